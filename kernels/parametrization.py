@@ -1,0 +1,202 @@
+"""Coordinates to grid positions (DESIGN.md sections 1-3), vectorized in NumPy.
+
+These are the formulas of the decode, written once in their numerically stable form; the OpenCL
+header `cl/parametrization.h` is the same function line for line, in float32. Every function takes
+arrays of one dtype (float32 or float64) and returns that dtype.
+
+Stable forms used here and in the kernel (never a division by cos(beta), never acos of a ratio):
+- the azimuth difference enters only through cos/sin of each azimuth, so a huge phi keeps its
+  precision: `cos d = cos pi cos pv + sin pi sin pv`, `sin d = sin pi cos pv - cos pi sin pv`;
+- `alpha = atan2(-a, c)` with `c = max(cos theta_i, 0)` (theta clamped to [0, pi/2]);
+- `beta = atan2(b, hypot(a, c))`, equal to `asin(clamp(b))` for a unit vector but well
+  conditioned at beta = +-pi/2, where asin's derivative is infinite; and independent of |w|,
+  so the vectors layout needs no normalization of w_i.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numpy as np
+
+TWO_PI = 2.0 * np.pi
+HALF_PI = 0.5 * np.pi
+HORIZON_EPS = 1e-6  # theta up to pi/2 + 1e-6 (z down to -1e-6) still counts as grazing
+POLE_EPS = 1e-7  # |projection of w_v on the xy plane| below this: view at the pole, phi_v = 0
+
+ANGLES = "angles"
+VECTORS = "vectors"
+LAYOUT_WIDTH = {ANGLES: 6, VECTORS: 8}
+
+
+class Onion(NamedTuple):
+    """Per-row query in grid terms; `valid` False marks rows that are NaN (bad input),
+    `visible` False rows below the horizon (value 0, no codebook read)."""
+
+    u: np.ndarray          # wrapped to [0, 1)
+    v: np.ndarray          # wrapped to [0, 1)
+    phi_v: np.ndarray      # reduced to [0, 2 pi)
+    theta_v: np.ndarray    # clamped to [0, pi/2]
+    alpha: np.ndarray      # [-pi/2, pi/2]
+    beta: np.ndarray       # [-pi/2, pi/2]
+    sin_beta: np.ndarray   # sin(beta); the "sine" spacing's axis
+    valid: np.ndarray
+    visible: np.ndarray
+
+
+def wrap_unit(x: np.ndarray) -> np.ndarray:
+    """x modulo 1 into [0, 1). If rounding lands on 1 (x a tiny negative number), the largest
+    value below 1 stands in, which selects the last texel as exact arithmetic would."""
+    f = x - np.floor(x)
+    below_one = np.nextafter(np.ones((), x.dtype), np.zeros((), x.dtype))
+    return np.where(f >= 1, below_one, f)
+
+
+def reduce_angle(s: np.ndarray, c: np.ndarray) -> np.ndarray:
+    """The angle with sine s and cosine c, in [0, 2 pi)."""
+    a = np.arctan2(s, c)
+    two_pi = np.asarray(TWO_PI, a.dtype)
+    a = np.where(a < 0, a + two_pi, a)
+    return np.where(a >= two_pi, np.zeros((), a.dtype), a)
+
+
+def horizon_limit(dtype: np.dtype) -> float:
+    """Largest theta of `dtype` that is not below the horizon (theta <= pi/2 + 1e-6)."""
+    limit = np.asarray(HALF_PI + HORIZON_EPS, np.float64)
+    t = limit.astype(dtype)
+    if t > limit:
+        t = np.nextafter(t, np.zeros((), dtype))
+    return t
+
+
+def onion_from_frame(sin_ti, cos_ti, cos_pi, sin_pi, cos_pv, sin_pv):
+    """(a, b, c) of section 2 from the light's polar parts and the view azimuth's unit vector e."""
+    cos_d = cos_pi * cos_pv + sin_pi * sin_pv
+    sin_d = sin_pi * cos_pv - cos_pi * sin_pv
+    zero = np.zeros((), cos_ti.dtype)
+    return sin_ti * cos_d, sin_ti * sin_d, np.maximum(cos_ti, zero)
+
+
+def alpha_beta(a: np.ndarray, b: np.ndarray, c: np.ndarray):
+    """alpha, beta and sin(beta) from (a, b, c), which need not be unit length."""
+    h = np.hypot(a, c)
+    alpha = np.arctan2(-a, c)
+    beta = np.arctan2(b, h)
+    norm = np.hypot(h, b)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        sin_beta = np.where(norm > 0, b / norm, np.zeros((), b.dtype))
+    return alpha, beta, sin_beta
+
+
+def onion_from_coords(coords: np.ndarray, layout: str = ANGLES, dtype=np.float64) -> Onion:
+    """Rows of the angles layout (u, v, theta_i, phi_i, theta_v, phi_v) or the vectors layout
+    (u, v, wi.xyz, wv.xyz) to grid terms, computed in `dtype`."""
+    x = np.asarray(coords).astype(dtype, copy=False)
+    width = LAYOUT_WIDTH[layout]
+    if x.ndim != 2 or x.shape[1] != width:
+        raise ValueError(f"coords must have shape [N, {width}] for the {layout} layout, "
+                         f"got {list(x.shape)}")
+    zero = np.zeros((), dtype)
+    half_pi = np.asarray(HALF_PI, dtype)
+    valid = np.isfinite(x).all(axis=1)
+    x = np.where(valid[:, None], x, zero)  # keep NaN out of the arithmetic; rows are masked
+    u, v = wrap_unit(x[:, 0]), wrap_unit(x[:, 1])
+    if layout == ANGLES:
+        ti, pi_, tv, pv = x[:, 2], x[:, 3], x[:, 4], x[:, 5]
+        valid &= (ti >= 0) & (tv >= 0)
+        limit = horizon_limit(dtype)
+        visible = valid & (ti <= limit) & (tv <= limit)
+        ti = np.minimum(ti, half_pi)
+        tv = np.minimum(tv, half_pi)
+        cos_pv, sin_pv = np.cos(pv), np.sin(pv)
+        a, b, c = onion_from_frame(np.sin(ti), np.cos(ti), np.cos(pi_), np.sin(pi_), cos_pv, sin_pv)
+        phi_v = reduce_angle(sin_pv, cos_pv)
+    else:
+        wi, wv = x[:, 2:5], x[:, 5:8]
+        ni, nv = np.linalg.norm(wi, axis=1), np.linalg.norm(wv, axis=1)
+        valid &= (ni > 0) & (nv > 0)
+        eps = np.asarray(HORIZON_EPS, dtype)
+        visible = valid & (wi[:, 2] >= -eps * ni) & (wv[:, 2] >= -eps * nv)
+        rho = np.hypot(wv[:, 0], wv[:, 1])
+        pole = rho <= np.asarray(POLE_EPS, dtype) * nv
+        safe_rho = np.where(pole, np.ones((), dtype), rho)
+        cos_pv = np.where(pole, np.ones((), dtype), wv[:, 0] / safe_rho)
+        sin_pv = np.where(pole, zero, wv[:, 1] / safe_rho)
+        tv = np.minimum(np.arctan2(rho, np.maximum(wv[:, 2], zero)), half_pi)
+        a = wi[:, 0] * cos_pv + wi[:, 1] * sin_pv
+        b = wi[:, 1] * cos_pv - wi[:, 0] * sin_pv
+        c = np.maximum(wi[:, 2], zero)
+        phi_v = reduce_angle(sin_pv, cos_pv)
+    alpha, beta, sin_beta = alpha_beta(a, b, c)
+    return Onion(u, v, phi_v, tv, alpha, beta, sin_beta, valid, visible)
+
+
+# -- positions on the grids -------------------------------------------------------------------
+
+class Taps(NamedTuple):
+    """Sample indices and weights on one axis, shape [N, K] (K = 2 linear, 1 nearest)."""
+
+    index: np.ndarray
+    weight: np.ndarray
+
+
+def linear_position(t: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """Clamped position t on an axis of n >= 2 samples -> (i0, w) with i0 in [0, n - 2]."""
+    t = np.clip(t, 0, n - 1)
+    i0 = np.minimum(np.floor(t), n - 2)
+    return i0.astype(np.int64), t - i0
+
+
+def taps_linear(t: np.ndarray, n: int, nearest: bool = False) -> Taps:
+    i0, w = linear_position(t, n)
+    if nearest:
+        i = np.where(w > 0.5, i0 + 1, i0)  # ties go to the lower sample
+        return Taps(i[:, None], np.ones_like(w)[:, None])
+    return Taps(np.stack([i0, i0 + 1], axis=1), np.stack([1 - w, w], axis=1))
+
+
+def taps_cyclic(phi: np.ndarray, n: int, nearest: bool = False) -> Taps:
+    """phi in [0, 2 pi) on the cyclic grid k * 2pi / n."""
+    t = phi * np.asarray(n / TWO_PI, phi.dtype)
+    i0 = np.floor(t)
+    w = t - i0
+    i0 = i0.astype(np.int64)
+    i0 = np.where(i0 >= n, 0, i0)
+    if nearest:
+        i = np.where(w > 0.5, i0 + 1, i0) % n
+        return Taps(i[:, None], np.ones_like(w)[:, None])
+    return Taps(np.stack([i0, (i0 + 1) % n], axis=1), np.stack([1 - w, w], axis=1))
+
+
+def axis_position(x: np.ndarray, lo: float, hi: float, n: int) -> np.ndarray:
+    """Position of x on n samples spread evenly over [lo, hi]."""
+    return (x - np.asarray(lo, x.dtype)) * np.asarray((n - 1) / (hi - lo), x.dtype)
+
+
+def beta_position(q: Onion, n_beta: int, spacing: str) -> np.ndarray:
+    if spacing == "sine":
+        return axis_position(q.sin_beta, -1.0, 1.0, n_beta)
+    return axis_position(q.beta, -HALF_PI, HALF_PI, n_beta)
+
+
+def texel_floor(x: np.ndarray, size: int) -> np.ndarray:
+    """floor(x * size) exactly, for x in [0, 1)."""
+    return np.minimum(np.floor(x * np.asarray(size, x.dtype)).astype(np.int64), size - 1)
+
+
+def taps_texels(u: np.ndarray, v: np.ndarray, width: int, height: int, bilinear: bool):
+    """Flat texel indices (row j = v, column i = u) and weights, shape [N, 1] or [N, 4]."""
+    if not bilinear:
+        i, j = texel_floor(u, width), texel_floor(v, height)
+        return (j * width + i)[:, None], np.ones_like(u)[:, None]
+    half = np.asarray(0.5, u.dtype)
+    s = u * np.asarray(width, u.dtype) - half
+    t = v * np.asarray(height, v.dtype) - half
+    s0, t0 = np.floor(s), np.floor(t)
+    ws, wt = s - s0, t - t0
+    i0 = s0.astype(np.int64) % width
+    j0 = t0.astype(np.int64) % height
+    i1, j1 = (i0 + 1) % width, (j0 + 1) % height
+    index = np.stack([j0 * width + i0, j0 * width + i1, j1 * width + i0, j1 * width + i1], axis=1)
+    weight = np.stack([(1 - ws) * (1 - wt), ws * (1 - wt), (1 - ws) * wt, ws * wt], axis=1)
+    return index, weight

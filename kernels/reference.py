@@ -1,0 +1,92 @@
+"""The NumPy reference decoder: DESIGN.md section 4 written as directly as vectorization allows.
+
+It is the specification the OpenCL kernel is tested against, in float64 (the accuracy reference)
+or float32 (the speed baseline of the benchmarks). Rows are decoded in chunks so a batch of
+millions of rows needs bounded memory.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from mlvq.kernels import parametrization as pm
+from mlvq.kernels.colour import to_rgb
+from mlvq.kernels.presets import get_preset
+from mlvq.materialset import MaterialSet
+
+CHUNK_ROWS = 1 << 15
+
+
+class ReferenceEvaluator:
+    """`evaluate(material, coords, quality, layout) -> [N, 3]`, the same interface as the
+    OpenCL evaluator. Invalid rows (NaN/Inf, theta < 0) come back as NaN."""
+
+    backend = "numpy"
+
+    def __init__(self, materials: MaterialSet, dtype=np.float64):
+        self.materials = materials
+        self.dtype = np.dtype(dtype)
+
+    def evaluate(self, material: str, coords: np.ndarray, quality: str = "standard",
+                 layout: str = pm.ANGLES) -> np.ndarray:
+        mat = self.materials.material(material)
+        preset = get_preset(quality)
+        coords = np.asarray(coords)
+        width = pm.LAYOUT_WIDTH[layout]
+        if coords.ndim != 2 or coords.shape[1] != width:
+            raise ValueError(f"coords must have shape [N, {width}], got {list(coords.shape)}")
+        out = np.empty((coords.shape[0], 3), self.dtype)
+        for start in range(0, coords.shape[0], CHUNK_ROWS):
+            rows = coords[start:start + CHUNK_ROWS]
+            out[start:start + len(rows)] = self._decode(mat, rows, preset, layout)
+        return out
+
+    def _decode(self, mat, coords, preset, layout) -> np.ndarray:
+        s, g, dt = self.materials, self.materials.grid, self.dtype
+        q = pm.onion_from_coords(coords, layout, dt)
+        rgb = np.zeros((coords.shape[0], 3), dt)
+        rgb[~q.valid] = np.nan
+        rows = np.flatnonzero(q.visible)  # below the horizon: 0, and no codebook is read
+        if rows.size == 0:
+            return rgb
+        q = pm.Onion(*(f[rows] for f in q))
+
+        texel, w6 = pm.taps_texels(q.u, q.v, mat.width, mat.height, preset.bilinear_texel)
+        phi = pm.taps_cyclic(q.phi_v, g.n_phi, preset.nearest_view)
+        theta = pm.taps_linear(pm.axis_position(q.theta_v, 0.0, pm.HALF_PI, g.n_theta),
+                               g.n_theta, preset.nearest_view)
+        alpha = pm.taps_linear(pm.axis_position(q.alpha, -pm.HALF_PI, pm.HALF_PI, g.n_alpha),
+                               g.n_alpha, preset.nearest_light)
+        beta = pm.taps_linear(pm.beta_position(q, g.n_beta, g.beta_spacing), g.n_beta,
+                              preset.nearest_light)
+
+        # Axes of the gathered arrays: [row, texel, phi_v, theta_v, alpha, beta].
+        k4 = mat.p6_index.reshape(-1)[texel]                                   # [N, T]
+        s6 = mat.p6_scale.reshape(-1)[texel].astype(dt)
+        ip = phi.index[:, None, :]
+        k3 = s.p4_index[k4[:, :, None], ip]                                    # [N, T, P]
+        s4 = s.p4_scale[k4[:, :, None], ip].astype(dt)
+        iq = theta.index[:, None, None, :]
+        mrow = s.p3_index[k3[..., None], iq]                                   # [N, T, P, Q]
+        s3 = s.p3_scale[k3[..., None], iq].astype(dt)
+        lum, chroma = s.m[mrow, 0], s.m[mrow, 1]
+
+        ia = alpha.index[:, None, None, None, :]
+        ib = beta.index[:, None, None, None, None, :]
+        wa = alpha.weight[:, None, None, None, :].astype(dt)
+        wb = beta.weight[:, None, None, None, None, :].astype(dt)
+        p1_row = s.p2_index[lum[..., None], ia]                                # [N, T, P, Q, A]
+        s2 = s.p2_scale[lum[..., None], ia].astype(dt)
+        y_ab = s.p1[p1_row[..., None], ib].astype(dt)                          # [..., A, B]
+        y = ((y_ab * wb).sum(-1) * s2 * wa).sum(-1)                            # [N, T, P, Q]
+        i1_row = s.i2[chroma[..., None], ia]
+        c_ab = s.c[s.i1[i1_row[..., None], ib]].astype(dt)                     # [..., A, B, 2]
+        c12 = ((c_ab * wb[..., None]).sum(-2) * wa[..., None]).sum(-2)        # [N, T, P, Q, 2]
+
+        colour = np.maximum(to_rgb(s.color_model, y, c12[..., 0], c12[..., 1]), 0)  # [..., 3]
+        weight = (w6.astype(dt) * s6)[:, :, None, None] \
+            * (phi.weight.astype(dt)[:, None, :] * s4)[..., None] \
+            * (theta.weight.astype(dt)[:, None, None, :] * s3)
+        value = (colour * weight[..., None]).reshape(len(rows), -1, 3).sum(1)
+        rgb[rows] = value * dt.type(mat.rgb_scale)
+        return rgb

@@ -1,0 +1,362 @@
+"""The `.mlvq` file (DESIGN.md section 5): shared MLVQ codebooks plus one P6 texture per material.
+
+`MaterialSet.read` validates every member before anything is returned, so a caller either gets a
+complete, consistent set or one `MLVQFormatError` naming the first member that is wrong.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import re
+import zipfile
+import zlib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, BinaryIO
+
+import numpy as np
+
+from mlvq.errors import MLVQFormatError
+
+FORMAT = "mlvq"
+VERSION = 1
+COLOR_MODELS = ("ycbcr", "yuv")
+BETA_SPACINGS = ("angle", "sine")
+MATERIAL_NAME = re.compile(r"[A-Za-z0-9._-]{1,64}")
+
+
+@dataclass(frozen=True)
+class Grid:
+    """Sample counts of the four angular axes (DESIGN.md section 3)."""
+
+    n_phi: int
+    n_theta: int
+    n_alpha: int
+    n_beta: int
+    beta_spacing: str = "angle"
+
+    def to_json(self) -> dict[str, Any]:
+        return {"n_phi": self.n_phi, "n_theta": self.n_theta, "n_alpha": self.n_alpha,
+                "n_beta": self.n_beta, "beta_spacing": self.beta_spacing}
+
+
+@dataclass
+class Material:
+    """One material's spatial level P6: a codebook-P4 row and a scale per texel, [height, width]."""
+
+    name: str
+    p6_index: np.ndarray
+    p6_scale: np.ndarray
+    rgb_scale: float = 1.0
+
+    @property
+    def width(self) -> int:
+        return int(self.p6_index.shape[1])
+
+    @property
+    def height(self) -> int:
+        return int(self.p6_index.shape[0])
+
+
+# (member, dtype, shape as header/array names); the order is the order of the chain of indices.
+_CODEBOOKS: tuple[tuple[str, str, tuple[str, str]], ...] = (
+    ("p4_index", "uint32", ("N4", "n_phi")),
+    ("p4_scale", "float32", ("N4", "n_phi")),
+    ("p3_index", "uint32", ("N3", "n_theta")),
+    ("p3_scale", "float32", ("N3", "n_theta")),
+    ("m", "uint32", ("NM", "2")),
+    ("p2_index", "uint32", ("N2", "n_alpha")),
+    ("p2_scale", "float32", ("N2", "n_alpha")),
+    ("p1", "float32", ("N1", "n_beta")),
+    ("i2", "uint32", ("NI2", "n_alpha")),
+    ("i1", "uint32", ("NI1", "n_beta")),
+    ("c", "float32", ("NC", "2")),
+)
+CODEBOOK_NAMES = tuple(name for name, _, _ in _CODEBOOKS)
+
+
+@dataclass
+class MaterialSet:
+    """Shared codebooks (P4 down to the chrominance table C) and the materials that index them."""
+
+    color_model: str
+    grid: Grid
+    p4_index: np.ndarray
+    p4_scale: np.ndarray
+    p3_index: np.ndarray
+    p3_scale: np.ndarray
+    m: np.ndarray
+    p2_index: np.ndarray
+    p2_scale: np.ndarray
+    p1: np.ndarray
+    i2: np.ndarray
+    i1: np.ndarray
+    c: np.ndarray
+    materials: dict[str, Material] = field(default_factory=dict)
+    info: dict[str, Any] = field(default_factory=dict)  # informative header keys, kept verbatim
+
+    # -- sizes -------------------------------------------------------------------------------
+    def codebook(self, name: str) -> np.ndarray:
+        return getattr(self, name)
+
+    def level_bytes(self) -> dict[str, int]:
+        """Bytes of each level as stored (index and scale arrays of a level added together)."""
+        levels = {"P4": ("p4_index", "p4_scale"), "P3": ("p3_index", "p3_scale"), "M": ("m",),
+                  "P2": ("p2_index", "p2_scale"), "P1": ("p1",), "I2": ("i2",), "I1": ("i1",),
+                  "C": ("c",)}
+        out = {lvl: sum(self.codebook(n).nbytes for n in names) for lvl, names in levels.items()}
+        out["P6"] = sum(m.p6_index.nbytes + m.p6_scale.nbytes for m in self.materials.values())
+        return out
+
+    @property
+    def nbytes(self) -> int:
+        return sum(self.level_bytes().values())
+
+    def material(self, name: str) -> Material:
+        try:
+            return self.materials[name]
+        except KeyError:
+            known = ", ".join(sorted(self.materials)) or "none"
+            raise KeyError(f"unknown material {name!r} (this set has: {known})") from None
+
+    # -- validation --------------------------------------------------------------------------
+    def validate(self) -> None:
+        """Check everything DESIGN.md section 5 requires; raise MLVQFormatError on the first fault."""
+        if self.color_model not in COLOR_MODELS:
+            raise MLVQFormatError("header.json", f"color_model must be one of {COLOR_MODELS}, "
+                                  f"got {self.color_model!r}")
+        _validate_grid(self.grid)
+        g = self.grid
+        dims = {"n_phi": g.n_phi, "n_theta": g.n_theta, "n_alpha": g.n_alpha, "n_beta": g.n_beta,
+                "2": 2}
+        for name, dtype, (rows, cols) in _CODEBOOKS:
+            arr = self.codebook(name)
+            member = f"{name}.npy"
+            _check_array(member, arr, dtype, None, dims[cols])
+            if arr.shape[0] < 1:
+                raise MLVQFormatError(member, "has no rows")
+            dims[rows] = arr.shape[0]
+        if self.p2_scale.shape != self.p2_index.shape:
+            raise MLVQFormatError("p2_scale.npy", f"shape {self.p2_scale.shape} differs from "
+                                  f"p2_index.npy {self.p2_index.shape}")
+        for idx, scale in (("p4_index", "p4_scale"), ("p3_index", "p3_scale")):
+            if self.codebook(scale).shape != self.codebook(idx).shape:
+                raise MLVQFormatError(f"{scale}.npy", f"shape {self.codebook(scale).shape} differs "
+                                      f"from {idx}.npy {self.codebook(idx).shape}")
+        if not self.materials:
+            raise MLVQFormatError("header.json", "lists no materials")
+        for mat in self.materials.values():
+            _validate_material(mat, dims["N4"])
+        # every index in range of the level it points to
+        _check_range("p4_index.npy", self.p4_index, self.p3_index.shape[0], "p3_index.npy")
+        _check_range("p3_index.npy", self.p3_index, self.m.shape[0], "m.npy")
+        _check_range("m.npy (column 0)", self.m[:, 0], self.p2_index.shape[0], "p2_index.npy")
+        _check_range("m.npy (column 1)", self.m[:, 1], self.i2.shape[0], "i2.npy")
+        _check_range("p2_index.npy", self.p2_index, self.p1.shape[0], "p1.npy")
+        _check_range("i2.npy", self.i2, self.i1.shape[0], "i1.npy")
+        _check_range("i1.npy", self.i1, self.c.shape[0], "c.npy")
+
+    # -- file I/O ----------------------------------------------------------------------------
+    def header(self) -> dict[str, Any]:
+        head: dict[str, Any] = dict(self.info)
+        head.update({
+            "format": FORMAT, "version": VERSION, "color_model": self.color_model,
+            "grid": self.grid.to_json(),
+            "materials": [{"name": m.name, "width": m.width, "height": m.height,
+                           "rgb_scale": float(m.rgb_scale)} for m in self.materials.values()],
+        })
+        return head
+
+    def write(self, path: str | Path | BinaryIO, compress: bool = True) -> None:
+        """Validate, then write the ZIP archive (deflated by default)."""
+        self.validate()
+        mode = zipfile.ZIP_DEFLATED if compress else zipfile.ZIP_STORED
+        with zipfile.ZipFile(path, "w", compression=mode) as zf:
+            zf.writestr("header.json", json.dumps(self.header(), indent=1))
+            for name in CODEBOOK_NAMES:
+                zf.writestr(f"{name}.npy", _npy_bytes(self.codebook(name)))
+            for mat in self.materials.values():
+                zf.writestr(f"materials/{mat.name}/p6_index.npy", _npy_bytes(mat.p6_index))
+                zf.writestr(f"materials/{mat.name}/p6_scale.npy", _npy_bytes(mat.p6_scale))
+
+    @classmethod
+    def read(cls, path: str | Path | BinaryIO) -> "MaterialSet":
+        """Read and fully validate a `.mlvq` file (path, or a binary file object, or bytes)."""
+        if isinstance(path, (bytes, bytearray, memoryview)):
+            path = io.BytesIO(bytes(path))
+        try:
+            zf = zipfile.ZipFile(path)
+        except FileNotFoundError:
+            raise
+        except (zipfile.BadZipFile, OSError, EOFError) as exc:
+            raise MLVQFormatError("(archive)", f"not a readable ZIP archive: {exc}") from None
+        with zf:
+            head = _read_header(zf)
+            grid = _parse_grid(head)
+            arrays = {name: _read_npy(zf, f"{name}.npy") for name in CODEBOOK_NAMES}
+            materials: dict[str, Material] = {}
+            for entry in _parse_material_entries(head):
+                name = entry["name"]
+                base = f"materials/{name}/"
+                mat = Material(name=name, p6_index=_read_npy(zf, base + "p6_index.npy"),
+                               p6_scale=_read_npy(zf, base + "p6_scale.npy"),
+                               rgb_scale=entry["rgb_scale"])
+                for member, arr in ((base + "p6_index.npy", mat.p6_index),
+                                    (base + "p6_scale.npy", mat.p6_scale)):
+                    if arr.ndim != 2 or arr.shape != (entry["height"], entry["width"]):
+                        raise MLVQFormatError(member, f"shape {arr.shape} does not match the header's "
+                                              f"height x width {entry['height']} x {entry['width']}")
+                materials[name] = mat
+        info = {k: v for k, v in head.items()
+                if k not in ("format", "version", "color_model", "grid", "materials")}
+        mset = cls(color_model=head.get("color_model"), grid=grid, materials=materials, info=info,
+                   **arrays)
+        mset.validate()
+        return mset
+
+
+# -- helpers ---------------------------------------------------------------------------------
+
+def _npy_bytes(arr: np.ndarray) -> bytes:
+    buf = io.BytesIO()
+    np.save(buf, np.ascontiguousarray(arr), allow_pickle=False)
+    return buf.getvalue()
+
+
+def _read_header(zf: zipfile.ZipFile) -> dict[str, Any]:
+    try:
+        raw = zf.read("header.json")
+    except KeyError:
+        raise MLVQFormatError("header.json", "missing from the archive") from None
+    except (zipfile.BadZipFile, OSError, EOFError, zlib.error) as exc:
+        raise MLVQFormatError("header.json", f"cannot be read: {exc}") from None
+    try:
+        head = json.loads(raw.decode("utf-8"))
+    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise MLVQFormatError("header.json", f"is not UTF-8 JSON: {exc}") from None
+    if not isinstance(head, dict):
+        raise MLVQFormatError("header.json", "must be a JSON object")
+    if head.get("format") != FORMAT:
+        raise MLVQFormatError("header.json", f"format must be {FORMAT!r}, got {head.get('format')!r}")
+    if head.get("version") != VERSION:
+        raise MLVQFormatError("header.json", f"version {head.get('version')!r} is not supported "
+                              f"(this reader reads version {VERSION})")
+    if head.get("color_model") not in COLOR_MODELS:
+        raise MLVQFormatError("header.json", f"color_model must be one of {COLOR_MODELS}, "
+                              f"got {head.get('color_model')!r}")
+    return head
+
+
+def _parse_grid(head: dict[str, Any]) -> Grid:
+    g = head.get("grid")
+    if not isinstance(g, dict):
+        raise MLVQFormatError("header.json", "grid must be an object")
+    values = {}
+    for key in ("n_phi", "n_theta", "n_alpha", "n_beta"):
+        v = g.get(key)
+        if not isinstance(v, int) or isinstance(v, bool):
+            raise MLVQFormatError("header.json", f"grid.{key} must be an integer, got {v!r}")
+        values[key] = v
+    grid = Grid(beta_spacing=g.get("beta_spacing", "angle"), **values)
+    _validate_grid(grid)
+    return grid
+
+
+def _validate_grid(g: Grid) -> None:
+    minimum = {"n_phi": 1, "n_theta": 2, "n_alpha": 2, "n_beta": 2}
+    for key, low in minimum.items():
+        v = getattr(g, key)
+        if not isinstance(v, (int, np.integer)) or not low <= v <= 1 << 16:
+            raise MLVQFormatError("header.json", f"grid.{key} must be an integer in [{low}, 65536], "
+                                  f"got {v!r}")
+    if g.beta_spacing not in BETA_SPACINGS:
+        raise MLVQFormatError("header.json", f"grid.beta_spacing must be one of {BETA_SPACINGS}, "
+                              f"got {g.beta_spacing!r}")
+
+
+def _parse_material_entries(head: dict[str, Any]) -> list[dict[str, Any]]:
+    entries = head.get("materials")
+    if not isinstance(entries, list) or not entries:
+        raise MLVQFormatError("header.json", "materials must be a non-empty list")
+    seen: set[str] = set()
+    out = []
+    for k, e in enumerate(entries):
+        where = f"materials[{k}]"
+        if not isinstance(e, dict):
+            raise MLVQFormatError("header.json", f"{where} must be an object")
+        name = e.get("name")
+        if not isinstance(name, str) or not MATERIAL_NAME.fullmatch(name):
+            raise MLVQFormatError("header.json", f"{where}.name {name!r} must match "
+                                  "[A-Za-z0-9._-]{1,64}")
+        if name in seen:
+            raise MLVQFormatError("header.json", f"material {name!r} is listed twice")
+        seen.add(name)
+        for key in ("width", "height"):
+            v = e.get(key)
+            if not isinstance(v, int) or isinstance(v, bool) or not 1 <= v <= 1 << 16:
+                raise MLVQFormatError("header.json", f"{where}.{key} must be an integer in "
+                                      f"[1, 65536], got {v!r}")
+        scale = e.get("rgb_scale", 1.0)
+        if not isinstance(scale, (int, float)) or isinstance(scale, bool) or not np.isfinite(scale):
+            raise MLVQFormatError("header.json", f"{where}.rgb_scale must be a finite number, "
+                                  f"got {scale!r}")
+        out.append({"name": name, "width": e["width"], "height": e["height"],
+                    "rgb_scale": float(scale)})
+    return out
+
+
+def _read_npy(zf: zipfile.ZipFile, member: str) -> np.ndarray:
+    try:
+        raw = zf.read(member)
+    except KeyError:
+        raise MLVQFormatError(member, "missing from the archive") from None
+    except (zipfile.BadZipFile, OSError, EOFError, zlib.error) as exc:
+        raise MLVQFormatError(member, f"cannot be read (truncated or corrupt archive?): {exc}") from None
+    try:
+        arr = np.load(io.BytesIO(raw), allow_pickle=False)
+    except Exception as exc:  # numpy raises ValueError/EOFError/OSError for broken .npy data
+        raise MLVQFormatError(member, f"is not a valid .npy array: {exc}") from None
+    if not isinstance(arr, np.ndarray):
+        raise MLVQFormatError(member, "is not a single .npy array")
+    return arr
+
+
+def _check_array(member: str, arr: Any, dtype: str, rows: int | None, cols: int) -> None:
+    if not isinstance(arr, np.ndarray):
+        raise MLVQFormatError(member, f"must be a NumPy array, got {type(arr).__name__}")
+    want = np.dtype(dtype).newbyteorder("<")
+    if arr.dtype != want and arr.dtype != np.dtype(dtype):
+        raise MLVQFormatError(member, f"dtype must be little-endian {dtype}, got {arr.dtype}")
+    if arr.dtype.byteorder == ">":
+        raise MLVQFormatError(member, f"dtype must be little-endian {dtype}, got big-endian")
+    if arr.ndim != 2 or arr.shape[1] != cols or (rows is not None and arr.shape[0] != rows):
+        want_shape = f"[{rows if rows is not None else 'N'}, {cols}]"
+        raise MLVQFormatError(member, f"shape must be {want_shape}, got {list(arr.shape)}")
+    if arr.dtype.kind == "f" and arr.size and not np.isfinite(arr).all():
+        bad = np.argwhere(~np.isfinite(arr))[0]
+        raise MLVQFormatError(member, f"holds a non-finite value at {tuple(int(i) for i in bad)}")
+
+
+def _check_range(member: str, arr: np.ndarray, n: int, target: str) -> None:
+    if arr.size and int(arr.max()) >= n:
+        bad = np.argwhere(arr >= n)[0]
+        raise MLVQFormatError(member, f"index {int(arr[tuple(bad)])} at {tuple(int(i) for i in bad)} "
+                              f"is out of range for {target} ({n} rows)")
+
+
+def _validate_material(mat: Material, n4: int) -> None:
+    base = f"materials/{mat.name}/"
+    if not isinstance(mat.name, str) or not MATERIAL_NAME.fullmatch(mat.name):
+        raise MLVQFormatError(base, f"material name {mat.name!r} must match [A-Za-z0-9._-]{{1,64}}")
+    if not isinstance(mat.p6_index, np.ndarray) or mat.p6_index.ndim != 2:
+        raise MLVQFormatError(base + "p6_index.npy", "must be a 2-D array [height, width]")
+    h, w = mat.p6_index.shape
+    if not (1 <= h <= 1 << 16 and 1 <= w <= 1 << 16):
+        raise MLVQFormatError(base + "p6_index.npy", f"shape {list(mat.p6_index.shape)} must be "
+                              "at least 1 x 1 and at most 65536 x 65536")
+    _check_array(base + "p6_index.npy", mat.p6_index, "uint32", h, w)
+    _check_array(base + "p6_scale.npy", mat.p6_scale, "float32", h, w)
+    if not np.isfinite(mat.rgb_scale):
+        raise MLVQFormatError("header.json", f"material {mat.name!r} rgb_scale is not finite")
+    _check_range(base + "p6_index.npy", mat.p6_index, n4, "p4_index.npy")
