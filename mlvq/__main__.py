@@ -1,0 +1,5 @@
+import sys
+
+from mlvq.cli import main
+
+sys.exit(main())

@@ -1,0 +1,86 @@
+"""Random valid material sets and coordinate batches, for tests and benchmarks.
+
+`random_material_set` builds codebook trees of any size with every index in range; the values
+are smooth enough in each axis to look like a BTF and varied enough that a wrong index or weight
+shows up as a large error.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from mlvq.materialset import Grid, Material, MaterialSet
+
+
+def random_material_set(seed: int = 0, *, color_model: str = "ycbcr", grid: Grid | None = None,
+                        sizes: dict[str, int] | None = None,
+                        materials: dict[str, tuple[int, int]] | None = None) -> MaterialSet:
+    """A valid MaterialSet. `sizes` gives rows per codebook (keys N4, N3, NM, N2, N1, NI2,
+    NI1, NC); `materials` maps names to (width, height)."""
+    rng = np.random.default_rng(seed)
+    grid = grid or Grid(n_phi=8, n_theta=5, n_alpha=9, n_beta=9, beta_spacing="angle")
+    n = {"N4": 20, "N3": 30, "NM": 40, "N2": 35, "N1": 25, "NI2": 30, "NI1": 25, "NC": 16}
+    n.update(sizes or {})
+    materials = materials or {"first": (16, 12), "second": (7, 9)}
+
+    def index(rows: int, cols: int, target: str) -> np.ndarray:
+        return rng.integers(0, n[target], size=(rows, cols), dtype=np.uint32)
+
+    def scale(rows: int, cols: int) -> np.ndarray:
+        return rng.uniform(0.25, 2.0, size=(rows, cols)).astype(np.float32)
+
+    # P1 rows: smooth positive luminance curves over beta.
+    b = np.linspace(-1, 1, grid.n_beta)
+    p1 = (0.5 + 0.4 * np.cos(rng.uniform(0.5, 3, (n["N1"], 1)) * b
+                             + rng.uniform(0, 6.3, (n["N1"], 1)))).astype(np.float32)
+    if color_model == "ycbcr":
+        c = rng.uniform(-0.25, 0.25, size=(n["NC"], 2)).astype(np.float32)
+    else:  # u', v' around the white point, v' kept well above the black threshold
+        c = np.stack([rng.uniform(0.17, 0.25, n["NC"]), rng.uniform(0.42, 0.52, n["NC"])],
+                     axis=1).astype(np.float32)
+    mats = {}
+    for name, (w, h) in materials.items():
+        mats[name] = Material(name=name, p6_index=index(h, w, "N4"), p6_scale=scale(h, w),
+                              rgb_scale=float(rng.uniform(0.5, 2.0)))
+    mset = MaterialSet(
+        color_model=color_model, grid=grid,
+        p4_index=index(n["N4"], grid.n_phi, "N3"), p4_scale=scale(n["N4"], grid.n_phi),
+        p3_index=index(n["N3"], grid.n_theta, "NM"), p3_scale=scale(n["N3"], grid.n_theta),
+        m=np.stack([rng.integers(0, n["N2"], n["NM"]), rng.integers(0, n["NI2"], n["NM"])],
+                   axis=1).astype(np.uint32),
+        p2_index=index(n["N2"], grid.n_alpha, "N1"), p2_scale=scale(n["N2"], grid.n_alpha),
+        p1=p1, i2=index(n["NI2"], grid.n_alpha, "NI1"), i1=index(n["NI1"], grid.n_beta, "NC"),
+        c=c, materials=mats, info={"source": "mlvq.testing.random_material_set", "seed": seed})
+    mset.validate()
+    return mset
+
+
+def sizes_for_bytes(target_bytes: int, grid: Grid) -> dict[str, int]:
+    """Codebook row counts whose arrays add up to about `target_bytes` (for benchmarks)."""
+    per_row = {"N4": 8 * grid.n_phi, "N3": 8 * grid.n_theta, "NM": 8, "N2": 8 * grid.n_alpha,
+               "N1": 4 * grid.n_beta, "NI2": 4 * grid.n_alpha, "NI1": 4 * grid.n_beta, "NC": 8}
+    share = target_bytes / len(per_row)
+    return {k: max(2, int(share / v)) for k, v in per_row.items()}
+
+
+def random_coords(n: int, seed: int = 0, layout: str = "angles", *, below_horizon: float = 0.0,
+                  dtype=np.float32) -> np.ndarray:
+    """Uniform queries on the upper hemisphere; a fraction `below_horizon` of rows points under it."""
+    rng = np.random.default_rng(seed)
+    u, v = rng.uniform(-2, 3, n), rng.uniform(-2, 3, n)
+    ti = np.arccos(rng.uniform(0, 1, n))
+    tv = np.arccos(rng.uniform(0, 1, n))
+    pi_, pv = rng.uniform(0, 2 * np.pi, n), rng.uniform(0, 2 * np.pi, n)
+    if below_horizon:
+        under = rng.uniform(0, 1, n) < below_horizon
+        ti = np.where(under, rng.uniform(np.pi / 2 + 1e-3, np.pi, n), ti)
+    if layout == "angles":
+        return np.stack([u, v, ti, pi_, tv, pv], axis=1).astype(dtype)
+    return np.concatenate([np.stack([u, v], 1), direction(ti, pi_), direction(tv, pv)],
+                          axis=1).astype(dtype)
+
+
+def direction(theta: np.ndarray, phi: np.ndarray) -> np.ndarray:
+    """Unit vectors (DESIGN.md section 1) for polar angles, [N, 3]."""
+    st = np.sin(theta)
+    return np.stack([st * np.cos(phi), st * np.sin(phi), np.cos(theta)], axis=1)
