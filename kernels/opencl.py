@@ -1,0 +1,319 @@
+"""The OpenCL evaluator: codebooks resident on one device, one kernel dispatch per batch.
+
+`Device` owns the context, the queue, the compiled programs and the bytes allocated on the
+device. `OpenCLEvaluator` uploads one `MaterialSet` in the kernel's layout (see cl/decode.cl)
+and evaluates batches of rows with the same interface as `ReferenceEvaluator`.
+
+Environment switches: PYOPENCL_CTX picks the device (as in pyopencl); MLVQ_CL_DEBUG=1 finishes the
+queue after every launch so a failure shows up at the launch that caused it;
+PYOPENCL_COMPILER_OUTPUT=1 prints the OpenCL compiler's messages.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import threading
+import time
+from dataclasses import dataclass
+from importlib import resources
+from typing import Any
+
+import numpy as np
+
+from mlvq.errors import DeviceUnavailable
+from mlvq.kernels import colour
+from mlvq.kernels import parametrization as pm
+from mlvq.kernels.presets import Preset, get_preset
+from mlvq.materialset import MaterialSet
+
+logger = logging.getLogger(__name__)
+
+KERNEL_NAME = "mlvq_decode"
+CL_DIR = resources.files("mlvq.kernels") / "cl"
+
+
+def _cl():
+    try:
+        import pyopencl as cl
+    except ImportError as exc:  # pragma: no cover - pyopencl is a hard dependency
+        raise DeviceUnavailable(f"pyopencl is not importable: {exc}") from None
+    return cl
+
+
+def list_devices() -> list[tuple[str, Any]]:
+    """Every OpenCL device as ('platform: device', device), in platform order."""
+    cl = _cl()
+    try:
+        platforms = cl.get_platforms()
+    except cl.Error as exc:  # PLATFORM_NOT_FOUND_KHR when no ICD is installed
+        raise DeviceUnavailable(
+            f"no OpenCL platform found ({exc}); install an OpenCL driver, e.g. Debian's "
+            "pocl-opencl-icd, or `pip install 'mlvq[pocl]'`") from None
+    out = []
+    for platform in platforms:
+        try:
+            devices = platform.get_devices()
+        except cl.Error:
+            continue
+        out.extend((f"{platform.name.strip()}: {d.name.strip()}", d) for d in devices)
+    if not out:
+        raise DeviceUnavailable("OpenCL platforms exist but none has a device")
+    return out
+
+
+def _pick_device(spec: str | int | None):
+    devices = list_devices()
+    if spec is None:
+        spec = os.environ.get("MLVQ_DEVICE") or None
+    if spec is None and os.environ.get("PYOPENCL_CTX"):
+        ctx = _cl().create_some_context(interactive=False)
+        return ctx.devices[0]
+    if spec is None:  # prefer a GPU, else the first device
+        cl = _cl()
+        gpus = [d for _, d in devices if d.type & cl.device_type.GPU]
+        return gpus[0] if gpus else devices[0][1]
+    if isinstance(spec, int) or (isinstance(spec, str) and spec.isdigit()):
+        k = int(spec)
+        if not 0 <= k < len(devices):
+            raise DeviceUnavailable(f"OpenCL device index {k} out of range; devices: "
+                                    + "; ".join(f"{i}: {n}" for i, (n, _) in enumerate(devices)))
+        return devices[k][1]
+    matches = [d for name, d in devices if spec.lower() in name.lower()]
+    if not matches:
+        raise DeviceUnavailable(f"no OpenCL device matches {spec!r}; devices: "
+                                + "; ".join(f"{i}: {n}" for i, (n, _) in enumerate(devices)))
+    return matches[0]
+
+
+class Device:
+    """One OpenCL device: context, in-order queue, program cache, allocated bytes."""
+
+    def __init__(self, spec: str | int | None = None, debug: bool | None = None):
+        cl = _cl()
+        self.cl = cl
+        self.device = _pick_device(spec)
+        self.context = cl.Context([self.device])
+        self.queue = cl.CommandQueue(self.context)
+        self.debug = bool(int(os.environ.get("MLVQ_CL_DEBUG", "0"))) if debug is None else debug
+        self.name = f"{self.device.platform.name.strip()}: {self.device.name.strip()}"
+        self.max_alloc = int(self.device.max_mem_alloc_size)
+        self.global_mem = int(self.device.global_mem_size)
+        self.allocated_bytes = 0
+        self._programs: dict[tuple[str, ...], Any] = {}
+        self._lock = threading.Lock()
+        logger.info("OpenCL device %s (%d MiB, max alloc %d MiB)", self.name,
+                    self.global_mem >> 20, self.max_alloc >> 20)
+
+    def buffer(self, host: np.ndarray, what: str):
+        """A read-only device copy of `host`, counted in allocated_bytes."""
+        if host.nbytes > self.max_alloc:
+            raise DeviceUnavailable(f"{what} needs {host.nbytes} bytes, more than the device's "
+                                    f"largest allocation ({self.max_alloc} bytes)")
+        mf = self.cl.mem_flags
+        buf = self.cl.Buffer(self.context, mf.READ_ONLY | mf.COPY_HOST_PTR,
+                             hostbuf=np.ascontiguousarray(host) if host.nbytes else np.zeros(1, np.uint32))
+        self.allocated_bytes += buf.size
+        return buf
+
+    def free(self, buf) -> None:
+        self.allocated_bytes -= buf.size
+        buf.release()
+
+    def kernel(self, defines: dict[str, str]):
+        """The decode kernel built with `defines`; built once per distinct set of defines."""
+        options = tuple(f"-D{k}={v}" for k, v in sorted(defines.items()))
+        with self._lock:
+            kern = self._programs.get(options)
+            if kern is None:
+                source = (CL_DIR / "decode.cl").read_text()
+                t0 = time.perf_counter()
+                program = self.cl.Program(self.context, source).build(
+                    options=list(options) + ["-I", str(CL_DIR), "-cl-mad-enable"])
+                kern = self.cl.Kernel(program, KERNEL_NAME)
+                self._programs[options] = kern
+                logger.info("built %s in %.2f s with %s", KERNEL_NAME, time.perf_counter() - t0,
+                            " ".join(options))
+            return kern
+
+
+def _f32_literal(x: float) -> str:
+    """A float32 value as an exact OpenCL hex-float literal."""
+    return float(np.float32(x)).hex() + "f"
+
+
+def _common_defines(mset: MaterialSet) -> dict[str, str]:
+    g = mset.grid
+    d = {"N_PHI": str(g.n_phi), "N_THETA": str(g.n_theta), "N_ALPHA": str(g.n_alpha),
+         "N_BETA": str(g.n_beta), "BETA_SINE": str(int(g.beta_spacing == "sine")),
+         "COLOR_YUV": str(int(mset.color_model == "yuv")),
+         "HORIZON_THETA": _f32_literal(pm.horizon_limit(np.float32)),
+         "HORIZON_EPS": _f32_literal(pm.HORIZON_EPS), "POLE_EPS": _f32_literal(pm.POLE_EPS),
+         "KR_CR": _f32_literal(colour.KR_CR), "KG_CB": _f32_literal(colour.KG_CB),
+         "KG_CR": _f32_literal(colour.KG_CR), "KB_CB": _f32_literal(colour.KB_CB),
+         "YUV_V_MIN": _f32_literal(colour.V_MIN)}
+    for r, row in enumerate("RGB"):
+        for k in range(3):
+            d[f"XYZ_{row}{k}"] = _f32_literal(colour.XYZ_TO_RGB[r, k])
+    return d
+
+
+def _preset_defines(preset: Preset, layout: str) -> dict[str, str]:
+    if layout not in pm.LAYOUT_WIDTH:
+        raise ValueError(f"unknown layout {layout!r} (one of: {', '.join(pm.LAYOUT_WIDTH)})")
+    return {"BILINEAR_TEXEL": str(int(preset.bilinear_texel)),
+            "NEAREST_VIEW": str(int(preset.nearest_view)),
+            "NEAREST_LIGHT": str(int(preset.nearest_light)),
+            "LAYOUT_VECTORS": str(int(layout == pm.VECTORS))}
+
+
+def _offsets(index: np.ndarray, row_length: int, what: str) -> np.ndarray:
+    """Row indices to element offsets (row * row_length), checked to fit in uint32."""
+    off = index.astype(np.uint64) * np.uint64(row_length)
+    if off.size and int(off.max()) + row_length > 0xFFFFFFFF:
+        raise DeviceUnavailable(f"{what} addresses more than 2**32 elements")
+    return off.astype(np.uint32)
+
+
+def _pair(a: np.ndarray, b_bits: np.ndarray) -> np.ndarray:
+    return np.stack([a.reshape(-1), b_bits.reshape(-1)], axis=1).astype(np.uint32)
+
+
+@dataclass(frozen=True)
+class _Placed:
+    """Where a material's P6 sits in the shared P6 buffer."""
+
+    offset: int
+    width: int
+    height: int
+    rgb_scale: float
+
+
+def device_layout(mset: MaterialSet) -> tuple[dict[str, np.ndarray], dict[str, _Placed]]:
+    """The arrays of cl/decode.cl's layout, and each material's place in the P6 array."""
+    g = mset.grid
+    bits = lambda a: np.ascontiguousarray(a, np.float32).view(np.uint32)  # noqa: E731
+    p3 = np.zeros((mset.p3_index.size, 4), np.uint32)
+    m_rows = mset.m[mset.p3_index.reshape(-1)]
+    p3[:, 0] = _offsets(m_rows[:, 0], g.n_alpha, "P2")
+    p3[:, 1] = _offsets(m_rows[:, 1], g.n_alpha, "I2")
+    p3[:, 2] = bits(mset.p3_scale).reshape(-1)
+    placed: dict[str, _Placed] = {}
+    p6_parts, offset = [], 0
+    for mat in mset.materials.values():
+        placed[mat.name] = _Placed(offset, mat.width, mat.height, float(mat.rgb_scale))
+        p6_parts.append(_pair(_offsets(mat.p6_index, g.n_phi, "P6"), bits(mat.p6_scale)))
+        offset += mat.p6_index.size
+    arrays = {
+        "p6": np.concatenate(p6_parts),
+        "p4": _pair(_offsets(mset.p4_index, g.n_theta, "P4"), bits(mset.p4_scale)),
+        "p3": p3,
+        "p2": _pair(_offsets(mset.p2_index, g.n_beta, "P2"), bits(mset.p2_scale)),
+        "p1": np.ascontiguousarray(mset.p1.reshape(-1), np.float32),
+        "i2": _offsets(mset.i2, g.n_beta, "I2").reshape(-1),
+        "i1c": np.ascontiguousarray(mset.c[mset.i1.reshape(-1)], np.float32),
+    }
+    if offset > 0xFFFFFFFF:
+        raise DeviceUnavailable("the materials' texels exceed 2**32")
+    return arrays, placed
+
+
+KERNEL_ARRAYS = ("p4", "p3", "p2", "p1", "i2", "i1c")
+
+
+class OpenCLEvaluator:
+    """`evaluate(material, coords, quality, layout) -> float32 [N, 3]` on one OpenCL device.
+
+    Not thread-safe: one thread (the service's device worker) makes the calls."""
+
+    backend = "opencl"
+
+    def __init__(self, materials: MaterialSet, device: Device | str | int | None = None,
+                 local_size: int | None = None):
+        materials.validate()
+        self.materials = materials
+        self.device = device if isinstance(device, Device) else Device(device)
+        self.local_size = local_size
+        self._defines = _common_defines(materials)
+        arrays, self._placed = device_layout(materials)
+        self._buffers = {name: self.device.buffer(arr, name) for name, arr in arrays.items()}
+        self.resident_bytes = sum(b.size for b in self._buffers.values())
+        self._io: dict[str, Any] = {}  # reusable coordinate/result buffers, grown on demand
+        self.last_dispatch: dict[str, float] = {}
+
+    # -- resources -----------------------------------------------------------------------------
+    def release(self) -> None:
+        for buf in list(self._buffers.values()) + list(self._io.values()):
+            self.device.free(buf)
+        self._buffers.clear()
+        self._io.clear()
+        self.resident_bytes = 0
+
+    def _io_buffer(self, name: str, nbytes: int, flags):
+        buf = self._io.get(name)
+        if buf is None or buf.size < nbytes:
+            if buf is not None:
+                self.device.free(buf)
+            size = max(nbytes, 1 << 16)
+            if size > self.device.max_alloc:
+                size = nbytes
+            buf = self.device.cl.Buffer(self.device.context, flags, size)
+            self.device.allocated_bytes += buf.size
+            self._io[name] = buf
+        return buf
+
+    def max_rows_per_dispatch(self, layout: str = pm.ANGLES) -> int:
+        return self.device.max_alloc // (4 * pm.LAYOUT_WIDTH[layout])
+
+    def prepare(self, quality: str = "standard", layout: str = pm.ANGLES) -> None:
+        """Build the kernel for (quality, layout) ahead of the first request."""
+        self._kernel(get_preset(quality), layout)
+
+    def _kernel(self, preset: Preset, layout: str):
+        return self.device.kernel({**self._defines, **_preset_defines(preset, layout)})
+
+    # -- evaluation ----------------------------------------------------------------------------
+    def evaluate(self, material: str, coords: np.ndarray, quality: str = "standard",
+                 layout: str = pm.ANGLES) -> np.ndarray:
+        if not self._buffers:
+            raise RuntimeError("this evaluator has been released")
+        placed = self._placed.get(material)
+        if placed is None:
+            self.materials.material(material)  # raises the KeyError naming what exists
+        preset = get_preset(quality)
+        kern = self._kernel(preset, layout)
+        width = pm.LAYOUT_WIDTH[layout]
+        coords = np.ascontiguousarray(coords, dtype=np.float32)
+        if coords.ndim != 2 or coords.shape[1] != width:
+            raise ValueError(f"coords must have shape [N, {width}] for the {layout} layout, "
+                             f"got {list(coords.shape)}")
+        n = coords.shape[0]
+        out = np.empty((n, 3), np.float32)
+        step = self.max_rows_per_dispatch(layout)
+        for start in range(0, n, step):
+            self._dispatch(kern, placed, coords[start:start + step], out[start:start + step])
+        return out
+
+    def _dispatch(self, kern, placed: _Placed, coords: np.ndarray, out: np.ndarray) -> None:
+        cl, queue = self.device.cl, self.device.queue
+        n = coords.shape[0]
+        if n == 0:
+            return
+        mf = cl.mem_flags
+        t0 = time.perf_counter()
+        cbuf = self._io_buffer("coords", coords.nbytes, mf.READ_ONLY)
+        obuf = self._io_buffer("rgb", out.nbytes, mf.WRITE_ONLY)
+        cl.enqueue_copy(queue, cbuf, coords, is_blocking=False)
+        b = self._buffers
+        kern.set_args(cbuf, obuf, np.uint32(n), b["p6"], np.uint32(placed.offset),
+                      np.uint32(placed.width), np.uint32(placed.height),
+                      np.float32(placed.rgb_scale), *(b[k] for k in KERNEL_ARRAYS))
+        local = self.local_size
+        global_size = n if local is None else -(-n // local) * local
+        event = cl.enqueue_nd_range_kernel(queue, kern, (global_size,),
+                                           None if local is None else (local,))
+        if self.device.debug:
+            queue.finish()
+        cl.enqueue_copy(queue, out, obuf, is_blocking=True)
+        t1 = time.perf_counter()
+        self.last_dispatch = {"rows": n, "seconds": t1 - t0, "kernel_event": event}
