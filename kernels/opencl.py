@@ -129,7 +129,7 @@ class Device:
                 source = (CL_DIR / "decode.cl").read_text()
                 t0 = time.perf_counter()
                 program = self.cl.Program(self.context, source).build(
-                    options=list(options) + ["-I", str(CL_DIR), "-cl-mad-enable"])
+                    options=list(options) + ["-I", str(CL_DIR)])
                 kern = self.cl.Kernel(program, KERNEL_NAME)
                 self._programs[options] = kern
                 logger.info("built %s in %.2f s with %s", KERNEL_NAME, time.perf_counter() - t0,

@@ -5,8 +5,9 @@ header `cl/parametrization.h` is the same function line for line, in float32. Ev
 arrays of one dtype (float32 or float64) and returns that dtype.
 
 Stable forms used here and in the kernel (never a division by cos(beta), never acos of a ratio):
-- the azimuth difference enters only through cos/sin of each azimuth, so a huge phi keeps its
-  precision: `cos d = cos pi cos pv + sin pi sin pv`, `sin d = sin pi cos pv - cos pi sin pv`;
+- d = phi_i - phi_v is kept exact as d_hi + d_lo (two-difference), and `cos d ~ cos d_hi -
+  sin d_hi * d_lo`, so cos d and sin d stay accurate relative to themselves near their zeros
+  (where alpha's sign decides between -pi/2 and +pi/2 at grazing light) and for huge phi;
 - `alpha = atan2(-a, c)` with `c = max(cos theta_i, 0)` (theta clamped to [0, pi/2]);
 - `beta = atan2(b, hypot(a, c))`, equal to `asin(clamp(b))` for a unit vector but well
   conditioned at beta = +-pi/2, where asin's derivative is infinite; and independent of |w|,
@@ -69,12 +70,20 @@ def horizon_limit(dtype: np.dtype) -> float:
     return t
 
 
-def onion_from_frame(sin_ti, cos_ti, cos_pi, sin_pi, cos_pv, sin_pv):
-    """(a, b, c) of section 2 from the light's polar parts and the view azimuth's unit vector e."""
-    cos_d = cos_pi * cos_pv + sin_pi * sin_pv
-    sin_d = sin_pi * cos_pv - cos_pi * sin_pv
-    zero = np.zeros((), cos_ti.dtype)
-    return sin_ti * cos_d, sin_ti * sin_d, np.maximum(cos_ti, zero)
+def two_difference(x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """x - y as hi + lo exactly (Knuth's TwoSum on x and -y)."""
+    hi = x - y
+    back = hi - x
+    return hi, (x - (hi - back)) - (y + back)
+
+
+def onion_abc(theta_i: np.ndarray, phi_i: np.ndarray, phi_v: np.ndarray):
+    """(a, b, c) of section 2 for the angles layout, theta_i already clamped to [0, pi/2]."""
+    d_hi, d_lo = two_difference(phi_i, phi_v)
+    cos_dh, sin_dh = np.cos(d_hi), np.sin(d_hi)
+    sin_ti = np.sin(theta_i)
+    return (sin_ti * (cos_dh - sin_dh * d_lo), sin_ti * (sin_dh + cos_dh * d_lo),
+            np.maximum(np.cos(theta_i), np.zeros((), theta_i.dtype)))
 
 
 def alpha_beta(a: np.ndarray, b: np.ndarray, c: np.ndarray):
@@ -108,9 +117,8 @@ def onion_from_coords(coords: np.ndarray, layout: str = ANGLES, dtype=np.float64
         visible = valid & (ti <= limit) & (tv <= limit)
         ti = np.minimum(ti, half_pi)
         tv = np.minimum(tv, half_pi)
-        cos_pv, sin_pv = np.cos(pv), np.sin(pv)
-        a, b, c = onion_from_frame(np.sin(ti), np.cos(ti), np.cos(pi_), np.sin(pi_), cos_pv, sin_pv)
-        phi_v = reduce_angle(sin_pv, cos_pv)
+        a, b, c = onion_abc(ti, pi_, pv)
+        phi_v = reduce_angle(np.sin(pv), np.cos(pv))
     else:
         wi, wv = x[:, 2:5], x[:, 5:8]
         ni, nv = np.linalg.norm(wi, axis=1), np.linalg.norm(wv, axis=1)
@@ -180,8 +188,9 @@ def beta_position(q: Onion, n_beta: int, spacing: str) -> np.ndarray:
 
 
 def texel_floor(x: np.ndarray, size: int) -> np.ndarray:
-    """floor(x * size) exactly, for x in [0, 1)."""
-    return np.minimum(np.floor(x * np.asarray(size, x.dtype)).astype(np.int64), size - 1)
+    """floor(x * size) exactly, for x in [0, 1): the product of a float32 and an integer below
+    2**29 is exact in float64 (the kernel gets the same answer with an fma test)."""
+    return np.minimum(np.floor(x.astype(np.float64) * size).astype(np.int64), size - 1)
 
 
 def taps_texels(u: np.ndarray, v: np.ndarray, width: int, height: int, bilinear: bool):

@@ -1,6 +1,6 @@
 """The `mlvq` command. Each part of the project registers its own subcommands:
 
-    eval, info            mlvq.kernels.cli
+    eval, info, devices   mlvq.kernels.cli
     serve                 mlvq.service.cli
     synth, compress, ...  mlvq.encoder.cli
     bench kernel|service|rd   mlvq.bench.cli
@@ -27,7 +27,12 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("-v", "--verbose", action="count", default=0, help="more log output")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name in SUBCOMMAND_MODULES:
-        importlib.import_module(name).register(sub)
+        try:
+            module = importlib.import_module(name)
+        except ModuleNotFoundError as exc:  # TODO(core): remove once every part has landed
+            logging.getLogger(__name__).debug("skipping %s: %s", name, exc)
+            continue
+        module.register(sub)
     return parser
 
 

@@ -84,3 +84,72 @@ def direction(theta: np.ndarray, phi: np.ndarray) -> np.ndarray:
     """Unit vectors (DESIGN.md section 1) for polar angles, [N, 3]."""
     st = np.sin(theta)
     return np.stack([st * np.cos(phi), st * np.sin(phi), np.cos(theta)], axis=1)
+
+
+def hard_coords(grid: Grid, width: int, height: int, n: int = 64, seed: int = 0) -> dict[str, np.ndarray]:
+    """Angles-layout rows for each hard input class, float32 [n, 6] per class: poles, exact
+    grazing, the mirror and retro planes, beta at +-pi/2, phi_v on and next to grid samples and
+    across the 0/2pi wrap, phi far outside [0, 2pi), u/v negative, huge and next to texel edges,
+    and rows below the horizon."""
+    rng = np.random.default_rng(seed)
+    f32 = np.float32
+    half_pi = f32(np.pi / 2)
+
+    def base() -> np.ndarray:
+        c = random_coords(n, int(rng.integers(1 << 31))).astype(np.float64)
+        return c
+
+    def ulps(x: np.ndarray, k: np.ndarray) -> np.ndarray:
+        x = np.asarray(x, f32)
+        out = x.copy()
+        for _ in range(int(np.abs(k).max(initial=0))):
+            step = np.abs(k) > 0
+            out = np.where(step & (k > 0), np.nextafter(out, f32(np.inf)), out)
+            out = np.where(step & (k < 0), np.nextafter(out, f32(-np.inf)), out)
+            k = np.where(k > 0, k - 1, np.where(k < 0, k + 1, k))
+        return out
+
+    cases: dict[str, np.ndarray] = {}
+    c = base(); c[:, 2] = 0; cases["light at the pole"] = c
+    c = base(); c[:, 4] = 0; cases["view at the pole"] = c
+    c = base(); c[:, 2] = 0; c[:, 4] = 0; cases["both at the pole"] = c
+    c = base(); c[:, 2] = half_pi; cases["light grazing float32(pi/2)"] = c
+    c = base(); c[:, 4] = half_pi; cases["view grazing float32(pi/2)"] = c
+    c = base(); c[:, 2] = half_pi; c[:, 4] = half_pi; cases["both grazing"] = c
+    c = base(); c[:, 2] = np.pi / 2 + 5e-7; c[:, 4] = np.pi / 2 + 9e-7; cases["within the horizon epsilon"] = c
+    c = base(); c[:, 3] = c[:, 5] + np.pi; cases["mirror plane (d = pi)"] = c
+    c = base(); c[:, 3] = c[:, 5]; cases["retro plane (d = 0)"] = c
+    c = base(); c[:, 2] = half_pi; c[:, 3] = c[:, 5] + rng.choice([-0.5, 0.5], n) * np.pi
+    cases["beta at +-pi/2 (grazing, d = +-pi/2)"] = c
+    k = rng.integers(0, grid.n_phi + 1, n)
+    grid_phi = (k * (2 * np.pi / grid.n_phi)).astype(f32)
+    c = base(); c[:, 5] = grid_phi; cases["phi_v on grid samples"] = c
+    c = base(); c[:, 5] = ulps(grid_phi, rng.integers(-3, 4, n)); cases["phi_v next to grid samples"] = c
+    c = base(); c[:, 5] = ulps(np.zeros(n, f32), rng.integers(-40, 41, n)) * rng.choice([1, 1e6], n)
+    cases["phi_v across the 0/2pi wrap"] = c
+    c = base(); c[:, 5] = ulps(np.full(n, 2 * np.pi, f32), rng.integers(-3, 4, n))
+    cases["phi_v next to 2pi"] = c
+    c = base(); c[:, 3] += rng.choice([-1, 1], n) * rng.uniform(50, 2000, n)
+    c[:, 5] += rng.choice([-1, 1], n) * rng.uniform(50, 2000, n); cases["phi far outside [0, 2pi)"] = c
+    kt = rng.integers(0, grid.n_theta, n)
+    c = base(); c[:, 4] = (kt * (np.pi / 2 / (grid.n_theta - 1))).astype(f32); cases["theta_v on grid samples"] = c
+    c = base(); c[:, 0] -= 7; c[:, 1] -= 11; cases["u, v negative"] = c
+    c = base(); c[:, 0] += rng.choice([-1, 1], n) * 1e6; c[:, 1] += rng.choice([-1, 1], n) * 1e6
+    cases["u, v huge (1e6)"] = c
+    edge_u = (rng.integers(0, width + 1, n) / width).astype(f32)
+    edge_v = (rng.integers(0, height + 1, n) / height).astype(f32)
+    c = base()
+    c[:, 0] = ulps(edge_u, rng.integers(-2, 3, n)) + rng.integers(-3, 4, n)
+    c[:, 1] = ulps(edge_v, rng.integers(-2, 3, n)) + rng.integers(-3, 4, n)
+    cases["u, v next to texel edges"] = c
+    c = base(); c[:, 0] = ulps(np.zeros(n, f32), -rng.integers(1, 3, n)); cases["u a tiny negative"] = c
+    c = base(); c[:, 2] = rng.uniform(np.pi / 2 + 2e-6, np.pi, n); cases["light below the horizon"] = c
+    c = base(); c[:, 4] = rng.uniform(np.pi / 2 + 2e-6, np.pi, n); cases["view below the horizon"] = c
+    return {name: np.asarray(v, np.float32) for name, v in cases.items()}
+
+
+def to_vectors(coords: np.ndarray) -> np.ndarray:
+    """Angles-layout rows [N, 6] to the vectors layout [N, 8], computed in float64."""
+    c = np.asarray(coords, np.float64)
+    return np.concatenate([c[:, :2], direction(c[:, 2], c[:, 3]), direction(c[:, 4], c[:, 5])],
+                          axis=1).astype(np.float32)

@@ -70,8 +70,9 @@ inline int load_query(__global const float *x, onion_t *q)
 }
 #else
 #define ROW_WIDTH 6
-/* (u, v, theta_i, phi_i, theta_v, phi_v); the azimuths enter only through their sines and
- * cosines, so a huge phi keeps its precision. */
+/* (u, v, theta_i, phi_i, theta_v, phi_v). d = phi_i - phi_v is kept exact as d_hi + d_lo
+ * (two-difference), so cos d and sin d stay accurate relative to themselves near their zeros
+ * (the onion's pole at beta = +-pi/2) and for huge phi. */
 inline int load_query(__global const float *x, onion_t *q)
 {
     const float ti = x[2], pi = x[3], tv = x[4], pv = x[5];
@@ -82,14 +83,16 @@ inline int load_query(__global const float *x, onion_t *q)
     q->u = wrap_unit(x[0]);
     q->v = wrap_unit(x[1]);
     q->theta_v = fmin(tv, MLVQ_HALF_PI_F);
-    float cos_ti, cos_pi, cos_pv;
+    float cos_ti, cos_dh, cos_pv;
     const float sin_ti = sincos(fmin(ti, MLVQ_HALF_PI_F), &cos_ti);
-    const float sin_pi = sincos(pi, &cos_pi);
+    const float d_hi = pi - pv;
+    const float back = d_hi - pi;
+    const float d_lo = (pi - (d_hi - back)) - (pv + back);
+    const float sin_dh = sincos(d_hi, &cos_dh);
     const float sin_pv = sincos(pv, &cos_pv);
-    const float cos_d = cos_pi * cos_pv + sin_pi * sin_pv;
-    const float sin_d = sin_pi * cos_pv - cos_pi * sin_pv;
     q->phi_v = reduce_angle(sin_pv, cos_pv);
-    alpha_beta(sin_ti * cos_d, sin_ti * sin_d, fmax(cos_ti, 0.0f), q);
+    alpha_beta(sin_ti * (cos_dh - sin_dh * d_lo), sin_ti * (sin_dh + cos_dh * d_lo),
+               fmax(cos_ti, 0.0f), q);
     return ROW_VISIBLE;
 }
 #endif

@@ -1,0 +1,108 @@
+"""`mlvq eval`, `mlvq info` and `mlvq devices`: the decode from the command line."""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+import numpy as np
+
+from mlvq.kernels import BACKENDS, PRESETS, make_evaluator
+from mlvq.kernels import parametrization as pm
+from mlvq.materialset import MaterialSet
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("eval", help="decode coordinates from a .npy file",
+                       description="Evaluate a material at float32 [N, 6] (angles) or [N, 8] "
+                                   "(vectors) coordinates; writes float32 [N, 3] linear RGB.")
+    p.add_argument("file", metavar="FILE.mlvq")
+    p.add_argument("--material", required=True, help="material name inside the file")
+    p.add_argument("--coords", required=True, metavar="IN.npy")
+    p.add_argument("--out", required=True, metavar="OUT.npy")
+    p.add_argument("--backend", choices=BACKENDS, default="opencl")
+    p.add_argument("--quality", choices=sorted(PRESETS), default="standard")
+    p.add_argument("--layout", choices=sorted(pm.LAYOUT_WIDTH), default=pm.ANGLES)
+    p.add_argument("--device", default=None, help="OpenCL device index or name substring")
+    p.set_defaults(func=cmd_eval)
+
+    p = sub.add_parser("info", help="header, sizes and compression figures of a .mlvq file")
+    p.add_argument("file", metavar="FILE.mlvq")
+    p.add_argument("--json", action="store_true", help="print JSON instead of text")
+    p.set_defaults(func=cmd_info)
+
+    p = sub.add_parser("devices", help="list the OpenCL devices mlvq can use")
+    p.set_defaults(func=cmd_devices)
+
+
+def cmd_eval(args: argparse.Namespace) -> int:
+    mset = MaterialSet.read(args.file)
+    mset.material(args.material)
+    try:
+        coords = np.load(args.coords, allow_pickle=False)
+    except (OSError, ValueError) as exc:
+        raise ValueError(f"{args.coords}: not a readable .npy file ({exc})") from None
+    width = pm.LAYOUT_WIDTH[args.layout]
+    if coords.ndim != 2 or coords.shape[1] != width or coords.dtype.kind != "f":
+        raise ValueError(f"{args.coords}: expected a float array [N, {width}] for the "
+                         f"{args.layout} layout, got {coords.dtype} {list(coords.shape)}")
+    options = {"device": args.device} if args.backend == "opencl" else {}
+    evaluator = make_evaluator(mset, args.backend, **options)
+    rgb = evaluator.evaluate(args.material, coords.astype(np.float32), args.quality, args.layout)
+    np.save(args.out, rgb.astype(np.float32))
+    return 0
+
+
+def info(mset: MaterialSet) -> dict:
+    """Header, bytes per level and compression figures (against 8-bit and half-float sources
+    sampled on the file's own grid, and on the 81 x 81 Bonn directions)."""
+    g = mset.grid
+    levels = mset.level_bytes()
+    total = sum(levels.values())
+    texels = sum(m.width * m.height for m in mset.materials.values())
+    grid_values = g.n_phi * g.n_theta * g.n_alpha * g.n_beta
+    figures = {}
+    for source, bytes_per_value in (("8-bit RGB", 3), ("half RGB", 6)):
+        for directions, per_texel in (("grid", grid_values), ("81x81", 81 * 81)):
+            figures[f"{source}, {directions}"] = texels * per_texel * bytes_per_value / total
+    return {
+        "color_model": mset.color_model, "grid": g.to_json(),
+        "materials": [{"name": m.name, "width": m.width, "height": m.height,
+                       "rgb_scale": m.rgb_scale} for m in mset.materials.values()],
+        "rows": {n: int(mset.codebook(n).shape[0]) for n in ("p4_index", "p3_index", "m",
+                                                              "p2_index", "p1", "i2", "i1", "c")},
+        "bytes_per_level": levels, "bytes": total, "compression_ratio": figures,
+        "reads_per_evaluation": {name: p.reads() for name, p in PRESETS.items()},
+        "info": mset.info,
+    }
+
+
+def cmd_info(args: argparse.Namespace) -> int:
+    data = info(MaterialSet.read(args.file))
+    if args.json:
+        print(json.dumps(data, indent=1))
+        return 0
+    g = data["grid"]
+    print(f"{args.file}: colour model {data['color_model']}, grid phi_v {g['n_phi']} x theta_v "
+          f"{g['n_theta']} x alpha {g['n_alpha']} x beta {g['n_beta']} ({g['beta_spacing']} spacing)")
+    for m in data["materials"]:
+        print(f"  material {m['name']}: {m['width']} x {m['height']} texels, rgb_scale {m['rgb_scale']:g}")
+    print("  rows: " + ", ".join(f"{k} {v}" for k, v in data["rows"].items()))
+    print("  bytes per level:")
+    for level, nbytes in data["bytes_per_level"].items():
+        print(f"    {level:3s} {nbytes:>12,d}  {100 * nbytes / data['bytes']:5.1f} %")
+    print(f"    all {data['bytes']:>12,d}")
+    print("  compression ratio (source / codebooks):")
+    for what, ratio in data["compression_ratio"].items():
+        print(f"    {what:18s} 1:{ratio:,.0f}")
+    for k, v in data["info"].items():
+        print(f"  {k}: {json.dumps(v)}")
+    return 0
+
+
+def cmd_devices(args: argparse.Namespace) -> int:
+    from mlvq.kernels.opencl import list_devices
+    for k, (name, dev) in enumerate(list_devices()):
+        print(f"{k}: {name} ({dev.max_compute_units} compute units, "
+              f"{dev.global_mem_size >> 20} MiB)")
+    return 0
