@@ -1,0 +1,47 @@
+"""Shared fixtures: one OpenCL device per available device, evaluators cached per material set."""
+
+from __future__ import annotations
+
+import os
+
+import numpy as np
+import pytest
+
+from mlvq.kernels.opencl import Device, list_devices
+
+
+def _device_specs() -> list[str]:
+    # MLVQ_TEST_DEVICES="0,2" limits the run; by default every OpenCL device is tested.
+    chosen = os.environ.get("MLVQ_TEST_DEVICES")
+    if chosen:
+        return chosen.split(",")
+    return [str(k) for k in range(len(list_devices()))]
+
+
+@pytest.fixture(scope="session", params=_device_specs())
+def device(request) -> Device:
+    return Device(request.param)
+
+
+def assert_matches_reference(got: np.ndarray, ref: np.ndarray, what: str = "",
+                             rel_l2: float = 1e-5, row_tol: float = 1e-4) -> None:
+    """The kernel contract: relative L2 error of the batch <= 1e-5 and every row within 1e-4 of
+    the batch's largest value; NaN exactly where the reference has NaN."""
+    assert got.shape == ref.shape, f"{what}: shape {got.shape} != {ref.shape}"
+    assert got.dtype == np.float32, f"{what}: dtype {got.dtype}"
+    nan_ref, nan_got = np.isnan(ref), np.isnan(got)
+    assert (nan_ref == nan_got).all(), (
+        f"{what}: NaN rows differ, first at {np.argwhere(nan_ref != nan_got)[0].tolist()}")
+    ok = ~nan_ref.any(axis=1)
+    g, r = got[ok].astype(np.float64), ref[ok]
+    if r.size == 0:
+        return
+    scale = np.abs(r).max()
+    err = np.abs(g - r)
+    norm = np.linalg.norm(r)
+    rel = np.linalg.norm(g - r) / norm if norm > 0 else np.linalg.norm(g - r)
+    assert rel <= rel_l2, f"{what}: relative L2 error {rel:.3g} > {rel_l2}"
+    worst = int(np.argmax(err.max(axis=1)))
+    assert err.max() <= row_tol * max(scale, 1e-30), (
+        f"{what}: row {worst} off by {err.max():.3g} (> {row_tol} x max {scale:.3g}): "
+        f"got {g[worst].tolist()}, want {r[worst].tolist()}")

@@ -1,0 +1,171 @@
+"""The OpenCL kernel against the float64 NumPy reference on every input class."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from conftest import assert_matches_reference
+from mlvq.kernels import PRESETS, ReferenceEvaluator
+from mlvq.kernels.opencl import OpenCLEvaluator
+from mlvq.materialset import Grid
+from mlvq.testing import hard_coords, random_coords, random_material_set, to_vectors
+
+# (colour model, grid): both colour models, both beta spacings, odd and even sizes, n_phi 1.
+MATERIAL_KINDS = {
+    "ycbcr-angle": ("ycbcr", Grid(n_phi=7, n_theta=4, n_alpha=9, n_beta=11, beta_spacing="angle")),
+    "ycbcr-sine": ("ycbcr", Grid(n_phi=12, n_theta=6, n_alpha=13, n_beta=13, beta_spacing="sine")),
+    "yuv-angle": ("yuv", Grid(n_phi=8, n_theta=7, n_alpha=7, n_beta=5, beta_spacing="angle")),
+    "yuv-sine": ("yuv", Grid(n_phi=5, n_theta=2, n_alpha=2, n_beta=2, beta_spacing="sine")),
+    "ycbcr-one-phi": ("ycbcr", Grid(n_phi=1, n_theta=3, n_alpha=5, n_beta=3, beta_spacing="angle")),
+}
+MATERIALS = {"first": (9, 7), "second": (16, 16), "one-texel": (1, 1)}
+
+
+@pytest.fixture(scope="module", params=sorted(MATERIAL_KINDS))
+def case(request, device):
+    model, grid = MATERIAL_KINDS[request.param]
+    mset = random_material_set(sorted(MATERIAL_KINDS).index(request.param), color_model=model,
+                               grid=grid, materials=MATERIALS)
+    kernel = OpenCLEvaluator(mset, device)
+    yield request.param, mset, kernel, ReferenceEvaluator(mset)
+    kernel.release()
+
+
+@pytest.mark.parametrize("quality", sorted(PRESETS))
+def test_random_rows(case, quality):
+    name, mset, kernel, ref = case
+    coords = random_coords(3000, seed=11, below_horizon=0.1)
+    for material in mset.materials:
+        assert_matches_reference(kernel.evaluate(material, coords, quality),
+                                 ref.evaluate(material, coords, quality),
+                                 f"{name}/{material}/{quality}")
+
+
+@pytest.mark.parametrize("quality", sorted(PRESETS))
+def test_hard_classes(case, quality):
+    name, mset, kernel, ref = case
+    for material, mat in mset.materials.items():
+        for label, coords in hard_coords(mset.grid, mat.width, mat.height, n=200).items():
+            assert_matches_reference(kernel.evaluate(material, coords, quality),
+                                     ref.evaluate(material, coords, quality),
+                                     f"{name}/{material}/{quality}/{label}")
+
+
+@pytest.mark.parametrize("quality", sorted(PRESETS))
+def test_vectors_layout_matches_reference_and_angles(case, quality):
+    name, mset, kernel, ref = case
+    angles = random_coords(2000, seed=5)
+    vectors = to_vectors(angles)
+    # vectors need not be unit length
+    vectors[:, 2:5] *= np.random.default_rng(1).uniform(0.01, 100, (len(vectors), 1))
+    vectors[:, 5:8] *= np.random.default_rng(2).uniform(0.01, 100, (len(vectors), 1))
+    got = kernel.evaluate("first", vectors, quality, "vectors")
+    assert_matches_reference(got, ref.evaluate("first", vectors, quality, "vectors"),
+                             f"{name}/{quality}/vectors")
+    assert_matches_reference(got, ref.evaluate("first", angles, quality, "angles"),
+                             f"{name}/{quality}/vectors vs angles")
+
+
+def test_vectors_layout_hard_classes(case):
+    name, mset, kernel, ref = case
+    mat = mset.materials["first"]
+    for label, coords in hard_coords(mset.grid, mat.width, mat.height, n=100).items():
+        if "beta at" in label:  # alpha's sign there rests on a dot product's rounding
+            continue
+        vectors = to_vectors(coords)
+        assert_matches_reference(kernel.evaluate("first", vectors, "standard", "vectors"),
+                                 ref.evaluate("first", vectors, "standard", "vectors"),
+                                 f"{name}/vectors/{label}")
+
+
+def test_view_pole_in_vectors_layout_means_phi_v_zero(case):
+    name, mset, kernel, ref = case
+    coords = random_coords(500, seed=8)
+    coords[:, 4] = 0
+    vectors = to_vectors(coords)
+    vectors[:, 5:7] = np.float32(1e-9)  # projection far below 1e-7: the pole
+    coords[:, 5] = 0
+    assert_matches_reference(kernel.evaluate("first", vectors, "standard", "vectors"),
+                             ref.evaluate("first", coords, "standard", "angles"),
+                             f"{name}/pole")
+
+
+def test_below_horizon_rows_are_zero_and_invalid_rows_nan(case):
+    _, _, kernel, _ = case
+    c = random_coords(8, seed=2)
+    c[0, 2] = np.pi / 2 + 1e-3
+    c[1, 4] = 3.0
+    c[2, 0] = np.nan
+    c[3, 5] = np.inf
+    c[4, 2] = -0.1
+    c[5, 4] = -1e-30
+    out = kernel.evaluate("first", c)
+    assert (out[:2] == 0).all()
+    assert np.isnan(out[2:6]).all()
+    assert np.isfinite(out[6:]).all() and (out[6:] >= 0).all()
+    v = to_vectors(random_coords(4, seed=3))
+    v[0, 4] = -0.5          # light under the surface
+    v[1, 5:8] = 0           # zero-length view
+    v[2, 3] = np.nan
+    out = kernel.evaluate("first", v, "standard", "vectors")
+    assert (out[0] == 0).all() and np.isnan(out[1:3]).all() and np.isfinite(out[3]).all()
+
+
+@pytest.mark.parametrize("rows", [0, 1, 7, 1_000_000])
+def test_batch_sizes(device, rows):
+    mset = random_material_set(42, materials={"m": (64, 48)})
+    kernel = OpenCLEvaluator(mset, device)
+    ref = ReferenceEvaluator(mset)
+    coords = random_coords(rows, seed=rows, below_horizon=0.05)
+    qualities = ["standard", "full"] if rows < 1_000_000 else ["standard"]
+    for quality in qualities:
+        got = kernel.evaluate("m", coords, quality)
+        assert got.shape == (rows, 3)
+        if rows:
+            assert_matches_reference(got, ref.evaluate("m", coords, quality), f"{rows}/{quality}")
+    kernel.release()
+
+
+def test_buffers_are_resident_and_reused(device):
+    mset = random_material_set(7)
+    kernel = OpenCLEvaluator(mset, device)
+    assert kernel.resident_bytes > mset.nbytes // 2
+    before = device.allocated_bytes
+    kernel.evaluate("first", random_coords(100, seed=1))
+    grown = device.allocated_bytes
+    kernel.evaluate("first", random_coords(100, seed=2))
+    assert device.allocated_bytes == grown >= before
+    kernel.release()
+    assert kernel.resident_bytes == 0
+    with pytest.raises(RuntimeError, match="released"):
+        kernel.evaluate("first", random_coords(1))
+
+
+def test_unknown_material_quality_layout_and_shape(device):
+    kernel = OpenCLEvaluator(random_material_set(1), device)
+    coords = random_coords(4)
+    with pytest.raises(KeyError, match="unknown material 'nope'.*first, second"):
+        kernel.evaluate("nope", coords)
+    with pytest.raises(ValueError, match="unknown quality 'best'"):
+        kernel.evaluate("first", coords, "best")
+    with pytest.raises(ValueError, match="unknown layout 'polar'"):
+        kernel.evaluate("first", coords, "standard", "polar")
+    with pytest.raises(ValueError, match=r"shape \[N, 8\]"):
+        kernel.evaluate("first", coords, "standard", "vectors")
+
+
+def test_programs_are_built_once_per_specialization(device):
+    # a grid no other test uses, so the session's device has built nothing for it yet
+    grid = Grid(n_phi=11, n_theta=3, n_alpha=4, n_beta=6, beta_spacing="sine")
+    kernel = OpenCLEvaluator(random_material_set(9, grid=grid), device)
+    coords = random_coords(10)
+    before = len(device._programs)
+    kernel.evaluate("first", coords)
+    count = len(device._programs)
+    assert count == before + 1
+    kernel.evaluate("second", coords)
+    kernel.evaluate("first", coords)
+    assert len(device._programs) == count  # materials share the set's program
+    kernel.evaluate("first", coords, "full")
+    assert len(device._programs) == count + 1
