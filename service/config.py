@@ -92,7 +92,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
             default = _convert(kind, os.environ[env])
         choices = {"backend": ["opencl", "numpy"], "log_format": ["text", "json"]}.get(f.name)
         parser.add_argument(flag, dest=f.name, type=kind, default=default, choices=choices,
-                            help=helptext + (f" (default: {default})" if default is not None else ""))
+                            help=helptext + (f" (default: {default})"
+                                              if default is not None and f.name != "token" else ""))
 
 
 def from_args(args: argparse.Namespace) -> ServiceConfig:

@@ -1,0 +1,31 @@
+"""`mlvq serve`: the HTTP/gRPC service (flags and MLVQ_* environment variables)."""
+
+from __future__ import annotations
+
+import argparse
+
+from mlvq.service import config as cfg
+
+EPILOG = """\
+Every option is also an environment variable: MLVQ_ and the option's name in capitals with
+underscores (MLVQ_PORT=9000, MLVQ_TOKEN=..., MLVQ_MATERIALS=a.mlvq:b.mlvq); a flag wins.
+
+Routes: POST /evaluate?material=NAME[&quality=...][&layout=angles|vectors] (float32 rows as
+application/octet-stream or application/x-npy, or JSON), GET /materials, GET /metrics, and the
+Open Inference Protocol (KServe v2): /v2, /v2/health/{live,ready}, /v2/models/NAME[/ready|/stats|
+/infer], /v2/repository/..., and gRPC inference.GRPCInferenceService on --grpc-port."""
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    parser = subparsers.add_parser(
+        "serve", help="serve materials over HTTP (REST and KServe v2) and gRPC",
+        description="Serve MLVQ materials: batched evaluation on one OpenCL device.",
+        epilog=EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
+    cfg.add_arguments(parser)
+    parser.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from mlvq.service.server import serve  # FastAPI/uvicorn load only when serving
+    serve(cfg.from_args(args))
+    return 0

@@ -1,0 +1,401 @@
+"""All wire conversion of the service, in one place: request bodies (raw float32, .npy, JSON,
+Open Inference Protocol JSON/binary/gRPC) to NumPy arrays and back, and the vectorized
+validation of coordinates. Arrays are views of the received buffers wherever the bytes allow."""
+
+from __future__ import annotations
+
+import ast
+import json
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from mlvq.kernels import parametrization as pm
+from mlvq.kernels.presets import PRESETS
+from mlvq.service.errors import BadRequest
+
+F32 = np.dtype("<f4")
+OCTETS = "application/octet-stream"
+NPY = "application/x-npy"
+JSON = "application/json"
+MEDIA_TYPES = (OCTETS, NPY, JSON)
+COLUMNS = {pm.ANGLES: ("u", "v", "theta_i", "phi_i", "theta_v", "phi_v"),
+           pm.VECTORS: ("u", "v", "wi.x", "wi.y", "wi.z", "wv.x", "wv.y", "wv.z")}
+INPUT, MASK_INPUT, OUTPUT = "COORDS", "MASK", "RGB"
+
+
+@dataclass
+class Query:
+    """One decoded evaluation request, protocol-independent."""
+
+    coords: np.ndarray                      # float32 [N, width], not yet validated
+    quality: str | None = None              # None: the server's default
+    layout: str = pm.ANGLES
+    mask: np.ndarray | None = None          # bool [N]: False rows have no surface
+    id: str = ""
+    binary_output: bool = False             # v2: answer RGB in the binary extension
+    extra: dict[str, Any] = field(default_factory=dict)
+
+
+# -- parameters ---------------------------------------------------------------------------------
+
+def check_quality(quality: str | None) -> str | None:
+    if quality is not None and quality not in PRESETS:
+        raise BadRequest(f"unknown quality {quality!r} (one of: {', '.join(PRESETS)})")
+    return quality
+
+
+def check_layout(layout: str | None) -> str:
+    layout = layout or pm.ANGLES
+    if layout not in pm.LAYOUT_WIDTH:
+        raise BadRequest(f"unknown layout {layout!r} (one of: {', '.join(pm.LAYOUT_WIDTH)})")
+    return layout
+
+
+def _rows_desc(layout: str) -> str:
+    return f"rows of {pm.LAYOUT_WIDTH[layout]} little-endian float32 values ({layout} layout)"
+
+
+# -- validation (before anything is queued) -----------------------------------------------------
+
+def validate_coords(x: np.ndarray, layout: str, rows: np.ndarray | None = None) -> None:
+    """Raise BadRequest naming the first bad row and column: non-finite values, theta < 0, a
+    zero direction vector. `rows` maps rows of `x` back to request rows (after a mask)."""
+    def where(r: int) -> int:
+        return int(rows[r]) if rows is not None else r
+
+    finite = np.isfinite(x)
+    if not finite.all():
+        r, c = np.argwhere(~finite)[0]
+        raise BadRequest(f"row {where(r)}, column {c} ({COLUMNS[layout][c]}) is {x[r, c]}: "
+                         "coordinates must be finite")
+    if layout == pm.ANGLES:
+        for c in (2, 4):
+            neg = x[:, c] < 0
+            if neg.any():
+                r = int(np.argmax(neg))
+                raise BadRequest(f"row {where(r)}, column {c} ({COLUMNS[layout][c]}) is "
+                                 f"{x[r, c]}: theta must be >= 0")
+    else:
+        for c, name in ((2, "wi"), (5, "wv")):
+            zero = (x[:, c] == 0) & (x[:, c + 1] == 0) & (x[:, c + 2] == 0)
+            if zero.any():
+                r = int(np.argmax(zero))
+                raise BadRequest(f"row {where(r)}, columns {c}-{c + 2} ({name}) are a zero "
+                                 "vector: a direction needs a length")
+
+
+def check_mask(mask: np.ndarray | None, n: int) -> np.ndarray | None:
+    if mask is None:
+        return None
+    mask = np.asarray(mask)
+    if mask.ndim != 1 or mask.shape[0] != n:
+        raise BadRequest(f"mask has {mask.shape[0] if mask.ndim == 1 else list(mask.shape)} "
+                         f"entries; it needs one per coordinate row ({n})")
+    return mask.astype(bool, copy=False)
+
+
+# -- REST /evaluate -----------------------------------------------------------------------------
+
+def coords_from_octets(buf: bytes | bytearray | memoryview, layout: str) -> np.ndarray:
+    width = pm.LAYOUT_WIDTH[layout]
+    row = 4 * width
+    if len(buf) % row:
+        raise BadRequest(f"body is {len(buf)} bytes, not a multiple of {row}: expected "
+                         f"{_rows_desc(layout)}; the last row has {len(buf) % row} bytes")
+    return np.frombuffer(buf, F32).reshape(-1, width)
+
+
+def coords_from_npy(buf: bytes | bytearray | memoryview, layout: str) -> np.ndarray:
+    """A .npy body, parsed without copying the data: header checks, then a view."""
+    mv = memoryview(buf)
+    if len(mv) < 10 or bytes(mv[:6]) != b"\x93NUMPY":
+        raise BadRequest("body is not a .npy file (no \\x93NUMPY magic)")
+    major = mv[6]
+    if major == 1:
+        hlen, start = int.from_bytes(mv[8:10], "little"), 10
+    elif major in (2, 3):
+        if len(mv) < 12:
+            raise BadRequest(".npy header is truncated")
+        hlen, start = int.from_bytes(mv[8:12], "little"), 12
+    else:
+        raise BadRequest(f".npy format version {major} is not supported")
+    try:
+        head = ast.literal_eval(bytes(mv[start:start + hlen]).decode("latin1"))
+        descr, fortran, shape = head["descr"], head["fortran_order"], tuple(head["shape"])
+    except (ValueError, SyntaxError, KeyError, TypeError, UnicodeDecodeError) as exc:
+        raise BadRequest(f".npy header cannot be read: {exc}") from None
+    width = pm.LAYOUT_WIDTH[layout]
+    try:
+        dtype = np.dtype(descr)
+    except TypeError:
+        raise BadRequest(f".npy dtype {descr!r} is not a NumPy dtype") from None
+    if dtype != F32:
+        raise BadRequest(f".npy dtype is {dtype.str}, expected little-endian float32 (<f4)")
+    if fortran and len(shape) > 1 and shape[0] > 1:
+        raise BadRequest(".npy array is Fortran-ordered; send a C-ordered array")
+    if len(shape) != 2 or shape[1] != width:
+        raise BadRequest(f".npy shape is {list(shape)}, expected [N, {width}] for the {layout} layout")
+    data = mv[start + hlen:]
+    need = shape[0] * width * 4
+    if len(data) != need:
+        raise BadRequest(f".npy data is {len(data)} bytes; shape {list(shape)} needs {need}")
+    return np.frombuffer(data, F32).reshape(shape)
+
+
+def _float_rows(values: Any, what: str, width: int) -> np.ndarray:
+    """JSON rows of numbers to float32 [N, width], with errors naming the first bad row."""
+    if not isinstance(values, list):
+        raise BadRequest(f"{what} must be a list, got {type(values).__name__}")
+    for r, row in enumerate(values):
+        if not isinstance(row, list) or len(row) != width:
+            got = f"{len(row)} values" if isinstance(row, list) else type(row).__name__
+            raise BadRequest(f"{what} row {r} has {got}, expected {width} numbers")
+    try:
+        arr = np.array(values, dtype=np.float64).reshape(-1, width)
+    except (ValueError, TypeError):
+        raise BadRequest(f"{what} must hold only numbers") from None
+    with np.errstate(over="ignore"):
+        return arr.astype(F32)
+
+
+def query_from_json(body: bytes | bytearray, layout_param: str | None,
+                    quality_param: str | None) -> tuple[str | None, Query]:
+    """`{"material": NAME, "coords": [[...], ...], "quality"?, "layout"?, "mask"?}`."""
+    obj = parse_json(body)
+    if not isinstance(obj, dict):
+        raise BadRequest("JSON body must be an object with \"coords\"")
+    if "coords" not in obj:
+        raise BadRequest("JSON body has no \"coords\" (a list of rows)")
+    layout = check_layout(obj.get("layout", layout_param))
+    quality = check_quality(obj.get("quality", quality_param))
+    coords = _float_rows(obj["coords"], "coords", pm.LAYOUT_WIDTH[layout])
+    mask = obj.get("mask")
+    if mask is not None:
+        if not isinstance(mask, list) or not all(isinstance(m, (bool, int)) for m in mask):
+            raise BadRequest("mask must be a list of booleans, one per row")
+        mask = np.array(mask, dtype=bool)
+    material = obj.get("material")
+    if material is not None and not isinstance(material, str):
+        raise BadRequest("material must be a string")
+    return material, Query(coords, quality, layout, mask)
+
+
+def parse_json(body: bytes | bytearray | memoryview) -> Any:
+    try:
+        return json.loads(bytes(body))
+    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise BadRequest(f"body is not valid JSON: {exc}") from None
+
+
+def npy_header(shape: tuple[int, ...]) -> bytes:
+    """A version 1.0 .npy header for a C-ordered little-endian float32 array."""
+    head = "{'descr': '<f4', 'fortran_order': False, 'shape': %r, }" % (tuple(shape),)
+    pad = 64 - (10 + len(head) + 1) % 64
+    head = head + " " * pad + "\n"
+    return b"\x93NUMPY\x01\x00" + len(head).to_bytes(2, "little") + head.encode("latin1")
+
+
+def encode_rgb(rgb: np.ndarray, media: str) -> list[bytes | memoryview]:
+    """float32 [N, 3] as body parts of the given media type; raw data is a view, not a copy."""
+    rgb = np.ascontiguousarray(rgb, F32)
+    if media == JSON:
+        return [json_bytes({"rgb": rgb.tolist()})]
+    raw = memoryview(rgb.reshape(-1).view(np.uint8))
+    return [raw] if media == OCTETS else [npy_header(rgb.shape), raw]
+
+
+def split_mask(body: memoryview, mask_length: str | None) -> tuple[np.ndarray | None, memoryview]:
+    """`Mask-Length: N`: the body's first N bytes are the coverage mask, one byte per row."""
+    if mask_length is None:
+        return None, body
+    if not mask_length.isdigit() or int(mask_length) > len(body):
+        raise BadRequest(f"Mask-Length {mask_length!r} must be a byte count within the "
+                         f"{len(body)}-byte body")
+    n = int(mask_length)
+    return np.frombuffer(body[:n], np.uint8), body[n:]
+
+
+def json_bytes(obj: Any) -> bytes:
+    return json.dumps(obj, separators=(",", ":"), allow_nan=False).encode()
+
+
+# -- Open Inference Protocol (KServe v2) --------------------------------------------------------
+
+DATATYPES = {"FP32": F32, "BOOL": np.dtype(bool)}
+
+
+def _param_value(p: Any) -> Any:
+    """A v2 parameter: plain JSON value (REST) or an InferParameter message (gRPC)."""
+    if hasattr(p, "WhichOneof"):
+        which = p.WhichOneof("parameter_choice")
+        return getattr(p, which) if which else None
+    return p
+
+
+def _str_param(params: Any, key: str) -> str | None:
+    if key not in params:
+        return None
+    v = _param_value(params[key])
+    if not isinstance(v, str):
+        raise BadRequest(f"parameter {key!r} must be a string, got {v!r}")
+    return v
+
+
+def _shape(raw: Any, where: str) -> tuple[int, ...]:
+    if not isinstance(raw, (list, tuple)) and not hasattr(raw, "__iter__"):
+        raise BadRequest(f"{where}: shape must be a list of integers")
+    shape = tuple(raw)
+    if not all(isinstance(d, int) and not isinstance(d, bool) and d >= 0 for d in shape):
+        raise BadRequest(f"{where}: shape {list(shape)} must hold non-negative integers")
+    return shape
+
+
+def _tensor_array(name: str, datatype: str, shape: tuple[int, ...], data: Any,
+                  raw: bytes | memoryview | None) -> np.ndarray:
+    """One input tensor to a NumPy array of its shape, from raw bytes or JSON/contents data."""
+    dtype = DATATYPES[datatype]
+    count = int(np.prod(shape)) if shape else 1
+    if raw is not None:
+        if len(raw) != count * dtype.itemsize:
+            raise BadRequest(f"input {name}: binary data is {len(raw)} bytes; shape {list(shape)} "
+                             f"of {datatype} needs {count * dtype.itemsize}")
+        return np.frombuffer(raw, dtype).reshape(shape)
+    if data is None:
+        raise BadRequest(f"input {name} has no data (neither \"data\" nor binary_data_size)")
+    try:
+        flat = np.array(data, dtype=np.float64 if datatype == "FP32" else bool).reshape(-1)
+    except (ValueError, TypeError):
+        raise BadRequest(f"input {name}: data must be a (nested) list of {datatype} values") from None
+    if datatype == "FP32":
+        with np.errstate(over="ignore"):
+            flat = flat.astype(F32)
+    if flat.size != count:
+        raise BadRequest(f"input {name}: data has {flat.size} elements; shape {list(shape)} needs "
+                         f"{count}")
+    return flat.reshape(shape)
+
+
+def query_from_v2(inputs: list[tuple[str, str, tuple[int, ...], Any, Any]], params: Any,
+                  outputs: list[tuple[str, Any]], binary_default: bool, req_id: str) -> Query:
+    """Common v2 decoding: `inputs` as (name, datatype, shape, json data, raw bytes | None)."""
+    layout_param = _str_param(params, "layout")
+    quality = check_quality(_str_param(params, "quality"))
+    arrays: dict[str, np.ndarray] = {}
+    for name, datatype, shape, data, raw in inputs:
+        if name not in (INPUT, MASK_INPUT):
+            raise BadRequest(f"unknown input {name!r} (this model takes {INPUT} FP32 [N, 6 or 8] "
+                             f"and optionally {MASK_INPUT} BOOL [N])")
+        want = "FP32" if name == INPUT else "BOOL"
+        if datatype != want:
+            raise BadRequest(f"input {name} has datatype {datatype!r}; this model takes {want}")
+        if name == INPUT:
+            if len(shape) != 2 or shape[1] not in (6, 8):
+                raise BadRequest(f"input {INPUT} has shape {list(shape)}; expected [N, 6] (angles) "
+                                 "or [N, 8] (vectors)")
+        elif len(shape) != 1:
+            raise BadRequest(f"input {MASK_INPUT} has shape {list(shape)}; expected [N]")
+        if name in arrays:
+            raise BadRequest(f"input {name} is given twice")
+        arrays[name] = _tensor_array(name, datatype, shape, data, raw)
+    if INPUT not in arrays:
+        raise BadRequest(f"request has no input {INPUT}")
+    coords = arrays[INPUT]
+    inferred = pm.ANGLES if coords.shape[1] == 6 else pm.VECTORS
+    layout = check_layout(layout_param or inferred)
+    if pm.LAYOUT_WIDTH[layout] != coords.shape[1]:
+        raise BadRequest(f"input {INPUT} has {coords.shape[1]} columns but layout {layout!r} "
+                         f"takes {pm.LAYOUT_WIDTH[layout]}")
+    binary = binary_default
+    for name, oparams in outputs:
+        if name != OUTPUT:
+            raise BadRequest(f"unknown output {name!r} (this model answers {OUTPUT})")
+        if "binary_data" in oparams:
+            binary = bool(_param_value(oparams["binary_data"]))
+    return Query(coords, quality, layout, arrays.get(MASK_INPUT), req_id, binary)
+
+
+def query_from_v2_rest(body: bytes | bytearray, header_length: str | None) -> Query:
+    """v2 REST: a JSON request, or JSON header + binary tensors (Inference-Header-Content-Length)."""
+    mv = memoryview(body)
+    if header_length is not None:
+        try:
+            hlen = int(header_length)
+        except ValueError:
+            raise BadRequest(f"Inference-Header-Content-Length {header_length!r} is not an "
+                             "integer") from None
+        if not 0 < hlen <= len(mv):
+            raise BadRequest(f"Inference-Header-Content-Length {hlen} is outside the body "
+                             f"({len(mv)} bytes)")
+        head, binary = parse_json(mv[:hlen]), mv[hlen:]
+    else:
+        head, binary = parse_json(mv), mv[:0]
+    if not isinstance(head, dict) or not isinstance(head.get("inputs"), list):
+        raise BadRequest("v2 request must be a JSON object with an \"inputs\" list")
+    params = head.get("parameters") or {}
+    if not isinstance(params, dict):
+        raise BadRequest("parameters must be an object")
+    offset = 0
+    inputs = []
+    for k, t in enumerate(head["inputs"]):
+        if not isinstance(t, dict):
+            raise BadRequest(f"inputs[{k}] must be an object")
+        name, datatype = t.get("name"), t.get("datatype")
+        if not isinstance(name, str) or not isinstance(datatype, str):
+            raise BadRequest(f"inputs[{k}] needs \"name\" and \"datatype\" strings")
+        shape = _shape(t.get("shape"), f"input {name}")
+        tparams = t.get("parameters") or {}
+        raw = None
+        if "binary_data_size" in tparams:
+            size = tparams["binary_data_size"]
+            if not isinstance(size, int) or size < 0 or offset + size > len(binary):
+                raise BadRequest(f"input {name}: binary_data_size {size!r} runs past the "
+                                 f"{len(binary)} binary bytes after the header")
+            raw = binary[offset:offset + size]
+            offset += size
+        inputs.append((name, datatype, shape, t.get("data"), raw))
+    if offset != len(binary):
+        raise BadRequest(f"{len(binary) - offset} binary bytes after the header belong to no input")
+    outputs = []
+    for t in head.get("outputs") or []:
+        if not isinstance(t, dict) or not isinstance(t.get("name"), str):
+            raise BadRequest("outputs entries must be objects with a \"name\"")
+        outputs.append((t["name"], t.get("parameters") or {}))
+    binary_default = bool(params.get("binary_data_output", False))
+    req_id = head.get("id", "")
+    return query_from_v2(inputs, params, outputs, binary_default,
+                         req_id if isinstance(req_id, str) else str(req_id))
+
+
+def v2_rest_response(model: str, query: Query, rgb: np.ndarray) -> tuple[bytes | list, int | None]:
+    """(body parts, header length or None): binary output when asked for, JSON data otherwise."""
+    out: dict[str, Any] = {"name": OUTPUT, "datatype": "FP32", "shape": list(rgb.shape)}
+    head: dict[str, Any] = {"model_name": model, "model_version": "1", "outputs": [out]}
+    if query.id:
+        head["id"] = query.id
+    if query.binary_output:
+        raw = memoryview(np.ascontiguousarray(rgb, F32).reshape(-1).view(np.uint8))
+        out["parameters"] = {"binary_data_size": raw.nbytes}
+        header = json_bytes(head)
+        return [header, raw], len(header)
+    out["data"] = np.asarray(rgb, F32).reshape(-1).tolist()
+    return [json_bytes(head)], None
+
+
+def query_from_grpc(request: Any) -> Query:
+    """v2 gRPC ModelInferRequest: raw_input_contents (one per input, in order) or contents."""
+    raws = list(request.raw_input_contents)
+    if raws and len(raws) != len(request.inputs):
+        raise BadRequest(f"raw_input_contents has {len(raws)} entries for {len(request.inputs)} "
+                         "inputs")
+    inputs = []
+    for k, t in enumerate(request.inputs):
+        shape = _shape(list(t.shape), f"input {t.name}")
+        data = None
+        if not raws:
+            data = list(t.contents.bool_contents) if t.datatype == "BOOL" \
+                else list(t.contents.fp32_contents)
+        inputs.append((t.name, t.datatype, shape, data, raws[k] if raws else None))
+    outputs = [(o.name, o.parameters) for o in request.outputs]
+    return query_from_v2(inputs, request.parameters, outputs, True, request.id)
