@@ -1,0 +1,5 @@
+import sys
+
+from mlvq.clients.cli import main
+
+sys.exit(main())

@@ -1,0 +1,69 @@
+"""Command-line client: evaluate an .npy file of coordinates on one or more mlvq servers.
+
+    python -m mlvq.clients --url http://127.0.0.1:8000 --material wool --coords IN.npy --out OUT.npy
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+
+import numpy as np
+
+from mlvq.clients.client import Client, EvaluateError
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--url", action="append", default=None,
+                        help="server URL (repeat to spread over several; env MLVQ_URL, "
+                             "comma-separated; default http://127.0.0.1:8000)")
+    parser.add_argument("--material", required=True, help="material name")
+    parser.add_argument("--coords", required=True, help="input .npy, float32 [N, 6] or [N, 8]")
+    parser.add_argument("--out", required=True, help="output .npy, float32 [N, 3]")
+    parser.add_argument("--mask", help="optional .npy of N booleans: rows with a surface")
+    parser.add_argument("--quality", help="quality preset (server default if unset)")
+    parser.add_argument("--layout", choices=["angles", "vectors"], default=None,
+                        help="coordinate layout (default: from the width of --coords)")
+    parser.add_argument("--token", default=os.environ.get("MLVQ_TOKEN"),
+                        help="bearer token (env MLVQ_TOKEN)")
+    parser.add_argument("--chunk-rows", type=int, default=1 << 18, help="rows per request")
+    parser.add_argument("--concurrency", type=int, default=4, help="requests in flight")
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    parser = subparsers.add_parser("client", help="evaluate coordinates on mlvq servers",
+                                   description=__doc__,
+                                   formatter_class=argparse.RawDescriptionHelpFormatter)
+    add_arguments(parser)
+    parser.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    urls = args.url or [u for u in os.environ.get("MLVQ_URL", "").split(",") if u] \
+        or ["http://127.0.0.1:8000"]
+    coords = np.load(args.coords, allow_pickle=False)
+    layout = args.layout or ("vectors" if coords.ndim == 2 and coords.shape[1] == 8 else "angles")
+    mask = np.load(args.mask, allow_pickle=False) if args.mask else None
+    t0 = time.perf_counter()
+    with Client(urls, token=args.token, chunk_rows=args.chunk_rows,
+                concurrency=args.concurrency) as client:
+        rgb = client.evaluate(args.material, coords, quality=args.quality, layout=layout, mask=mask)
+    dt = time.perf_counter() - t0
+    np.save(args.out, rgb)
+    print(f"{coords.shape[0]} rows in {dt:.3f} s ({coords.shape[0] / max(dt, 1e-9):,.0f} rows/s) "
+          f"-> {args.out}", file=sys.stderr)
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m mlvq.clients", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    add_arguments(parser)
+    args = parser.parse_args(argv)
+    try:
+        return run(args)
+    except (EvaluateError, ValueError, OSError) as exc:
+        print(f"mlvq client: error: {exc}", file=sys.stderr)
+        return 1

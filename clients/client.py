@@ -1,0 +1,260 @@
+"""The Python client render nodes use: `Client(url).evaluate(material, coords) -> ndarray`.
+
+Huge arrays are split into chunks sent as pipelined requests (several in flight, each a raw
+float32 body); a chunk is retried with exponential backoff on 503 (honouring Retry-After),
+429, 502, 504 and lost connections -- safe, since evaluation is idempotent -- and chunks are
+spread round-robin over several server URLs, a retry moving on to the next one. Rows a coverage
+mask marks as having no surface are never sent and come back as (0, 0, 0).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import random
+import threading
+import time
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+from typing import Sequence
+
+import httpx
+import numpy as np
+
+from mlvq.errors import MLVQError
+
+logger = logging.getLogger(__name__)
+
+WIDTH = {"angles": 6, "vectors": 8}
+RETRY_STATUS = (429, 502, 503, 504)
+
+
+class EvaluateError(MLVQError):
+    """The server refused a request (4xx, or 5xx after the retries); `status` is the HTTP status
+    (0 when no server could be reached) and the message is the server's `error`."""
+
+    def __init__(self, status: int, message: str):
+        super().__init__(f"HTTP {status}: {message}" if status else message)
+        self.status = status
+        self.message = message
+
+
+@dataclass
+class _Plan:
+    rows: np.ndarray | None         # indices of the covered rows (None: all)
+    coords: np.ndarray              # float32 [M, width], C-contiguous
+    chunks: list[tuple[int, int]]   # [start, stop) into coords
+
+
+class _Base:
+    def __init__(self, url: str | Sequence[str], *, token: str | None = None,
+                 timeout: float = 120.0, chunk_rows: int = 1 << 18, concurrency: int = 4,
+                 retries: int = 8, backoff_s: float = 0.05, max_backoff_s: float = 5.0,
+                 transport: httpx.BaseTransport | httpx.AsyncBaseTransport | None = None):
+        self.urls = [url] if isinstance(url, str) else list(url)
+        if not self.urls:
+            raise ValueError("give at least one server URL")
+        self.urls = [u.rstrip("/") for u in self.urls]
+        self.headers = {"Authorization": f"Bearer {token}"} if token else {}
+        self.timeout = timeout
+        self.chunk_rows = max(1, int(chunk_rows))
+        self.concurrency = max(1, int(concurrency))
+        self.retries = retries
+        self.backoff_s = backoff_s
+        self.max_backoff_s = max_backoff_s
+        self.transport = transport  # httpx transport override (tests, custom TLS)
+        self._next = 0
+        self._lock = threading.Lock()
+
+    def _first_url(self) -> int:
+        with self._lock:
+            k = self._next
+            self._next = (self._next + 1) % len(self.urls)
+            return k
+
+    def _plan(self, coords: np.ndarray, layout: str, mask: np.ndarray | None) -> _Plan:
+        if layout not in WIDTH:
+            raise ValueError(f"unknown layout {layout!r} (one of: {', '.join(WIDTH)})")
+        coords = np.asarray(coords)
+        if coords.ndim != 2 or coords.shape[1] != WIDTH[layout]:
+            raise ValueError(f"coords must have shape [N, {WIDTH[layout]}] for the {layout} "
+                             f"layout, got {list(coords.shape)}")
+        rows = None
+        if mask is not None:
+            mask = np.asarray(mask, bool)
+            if mask.shape != (coords.shape[0],):
+                raise ValueError(f"mask must have shape [{coords.shape[0]}], got {list(mask.shape)}")
+            rows = np.flatnonzero(mask)
+            coords = coords[rows]
+        coords = np.ascontiguousarray(coords, dtype="<f4")
+        n = coords.shape[0]
+        chunks = [(s, min(n, s + self.chunk_rows)) for s in range(0, n, self.chunk_rows)]
+        return _Plan(rows, coords, chunks)
+
+    @staticmethod
+    def _params(material: str, quality: str | None, layout: str) -> dict[str, str]:
+        params = {"material": material, "layout": layout}
+        if quality:
+            params["quality"] = quality
+        return params
+
+    def _delay(self, attempt: int, response: httpx.Response | None) -> float:
+        if response is not None and "retry-after" in response.headers:
+            try:
+                return min(float(response.headers["retry-after"]), self.max_backoff_s)
+            except ValueError:
+                pass
+        base = min(self.max_backoff_s, self.backoff_s * 2 ** attempt)
+        return base * random.uniform(0.5, 1.0)  # jitter keeps retrying clients apart
+
+    @staticmethod
+    def _error(response: httpx.Response) -> EvaluateError:
+        try:
+            message = response.json().get("error", response.text)
+        except ValueError:
+            message = response.text or response.reason_phrase
+        return EvaluateError(response.status_code, message)
+
+    @staticmethod
+    def _decode(response: httpx.Response, rows: int) -> np.ndarray:
+        out = np.frombuffer(response.content, "<f4")
+        if out.size != 3 * rows:
+            raise EvaluateError(response.status_code, f"answer has {out.size} floats for {rows} "
+                                "rows; expected 3 per row")
+        return out.reshape(rows, 3)
+
+    @staticmethod
+    def _assemble(plan: _Plan, n: int, parts: list[np.ndarray]) -> np.ndarray:
+        out = np.zeros((n, 3), np.float32) if plan.rows is not None else \
+            np.empty((n, 3), np.float32)
+        dest = out if plan.rows is None else np.empty((plan.coords.shape[0], 3), np.float32)
+        for (start, stop), part in zip(plan.chunks, parts):
+            dest[start:stop] = part
+        if plan.rows is not None:
+            out[plan.rows] = dest
+        return out
+
+
+class Client(_Base):
+    """Blocking client; chunks of one call run on up to `concurrency` threads."""
+
+    def __init__(self, url: str | Sequence[str], **options):
+        super().__init__(url, **options)
+        limits = httpx.Limits(max_connections=self.concurrency * len(self.urls),
+                              max_keepalive_connections=self.concurrency * len(self.urls))
+        self.http = httpx.Client(timeout=self.timeout, headers=self.headers, limits=limits,
+                                 transport=self.transport)
+        self._pool = ThreadPoolExecutor(self.concurrency, thread_name_prefix="mlvq-client")
+
+    def __enter__(self) -> "Client":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def close(self) -> None:
+        self._pool.shutdown(wait=True)
+        self.http.close()
+
+    def materials(self) -> list[dict]:
+        response = self.http.get(self.urls[self._first_url()] + "/materials")
+        if response.status_code != 200:
+            raise self._error(response)
+        return response.json()["materials"]
+
+    def evaluate(self, material: str, coords: np.ndarray, *, quality: str | None = None,
+                 layout: str = "angles", mask: np.ndarray | None = None) -> np.ndarray:
+        """float32 [N, 3] linear RGB, one row per input row, in order."""
+        n = np.asarray(coords).shape[0]
+        plan = self._plan(coords, layout, mask)
+        params = self._params(material, quality, layout)
+        if len(plan.chunks) <= 1:
+            parts = [self._send(params, plan.coords[a:b]) for a, b in plan.chunks]
+        else:
+            futures = [self._pool.submit(self._send, params, plan.coords[a:b])
+                       for a, b in plan.chunks]
+            parts = [f.result() for f in futures]
+        return self._assemble(plan, n, parts)
+
+    def _send(self, params: dict[str, str], chunk: np.ndarray) -> np.ndarray:
+        k = self._first_url()
+        body = chunk.tobytes()
+        for attempt in range(self.retries + 1):
+            url = self.urls[(k + attempt) % len(self.urls)] + "/evaluate"
+            response = None
+            try:
+                response = self.http.post(url, params=params, content=body,
+                                          headers={"Content-Type": "application/octet-stream"})
+            except httpx.TransportError as exc:
+                last: EvaluateError = EvaluateError(0, f"{url}: {type(exc).__name__}: {exc}")
+            else:
+                if response.status_code == 200:
+                    return self._decode(response, chunk.shape[0])
+                last = self._error(response)
+                if response.status_code not in RETRY_STATUS:
+                    raise last
+            if attempt < self.retries:
+                delay = self._delay(attempt, response)
+                logger.info("retrying %d rows in %.3f s after: %s", chunk.shape[0], delay, last)
+                time.sleep(delay)
+        raise last
+
+
+class AsyncClient(_Base):
+    """asyncio client; chunks of one call are in flight `concurrency` at a time."""
+
+    def __init__(self, url: str | Sequence[str], **options):
+        super().__init__(url, **options)
+        limits = httpx.Limits(max_connections=self.concurrency * len(self.urls))
+        self.http = httpx.AsyncClient(timeout=self.timeout, headers=self.headers, limits=limits,
+                                      transport=self.transport)
+
+    async def __aenter__(self) -> "AsyncClient":
+        return self
+
+    async def __aexit__(self, *exc) -> None:
+        await self.aclose()
+
+    async def aclose(self) -> None:
+        await self.http.aclose()
+
+    async def materials(self) -> list[dict]:
+        response = await self.http.get(self.urls[self._first_url()] + "/materials")
+        if response.status_code != 200:
+            raise self._error(response)
+        return response.json()["materials"]
+
+    async def evaluate(self, material: str, coords: np.ndarray, *, quality: str | None = None,
+                       layout: str = "angles", mask: np.ndarray | None = None) -> np.ndarray:
+        n = np.asarray(coords).shape[0]
+        plan = self._plan(coords, layout, mask)
+        params = self._params(material, quality, layout)
+        gate = asyncio.Semaphore(self.concurrency)
+
+        async def one(a: int, b: int) -> np.ndarray:
+            async with gate:
+                return await self._send(params, plan.coords[a:b])
+        parts = await asyncio.gather(*(one(a, b) for a, b in plan.chunks))
+        return self._assemble(plan, n, list(parts))
+
+    async def _send(self, params: dict[str, str], chunk: np.ndarray) -> np.ndarray:
+        k = self._first_url()
+        body = chunk.tobytes()
+        for attempt in range(self.retries + 1):
+            url = self.urls[(k + attempt) % len(self.urls)] + "/evaluate"
+            response = None
+            try:
+                response = await self.http.post(
+                    url, params=params, content=body,
+                    headers={"Content-Type": "application/octet-stream"})
+            except httpx.TransportError as exc:
+                last: EvaluateError = EvaluateError(0, f"{url}: {type(exc).__name__}: {exc}")
+            else:
+                if response.status_code == 200:
+                    return self._decode(response, chunk.shape[0])
+                last = self._error(response)
+                if response.status_code not in RETRY_STATUS:
+                    raise last
+            if attempt < self.retries:
+                await asyncio.sleep(self._delay(attempt, response))
+        raise last

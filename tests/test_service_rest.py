@@ -1,0 +1,216 @@
+"""REST routes of the service (DESIGN.md sections 6-7): every body type, every error with its
+message, and correct answers after each error."""
+
+from __future__ import annotations
+
+import io
+import json
+
+import httpx
+import numpy as np
+import pytest
+
+from mlvq.service.config import ServiceConfig
+from mlvq.service.server import ServerThread
+from mlvq.service.testing import Reference, available_backend, write_material_set
+from mlvq.testing import random_coords
+
+MAX_BODY = 1 << 20
+
+
+@pytest.fixture(scope="module")
+def served(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("materials")
+    path_a, set_a = write_material_set(folder, "set_a", seed=1)
+    path_b, set_b = write_material_set(folder, "set_b", seed=2, materials={"third": (5, 4)},
+                                       color_model="yuv")
+    config = ServiceConfig(materials=[str(path_a), str(path_b)], port=0, grpc_port=-1,
+                           backend=available_backend(), max_body_bytes=MAX_BODY)
+    with ServerThread(config) as server:
+        with httpx.Client(base_url=server.url, timeout=30) as http:
+            yield server, http, Reference(set_a, set_b)
+
+
+def post_raw(http, coords, material="first", **params):
+    return http.post("/evaluate", params={"material": material, **params},
+                     content=np.ascontiguousarray(coords, np.float32).tobytes(),
+                     headers={"Content-Type": "application/octet-stream"})
+
+
+def rgb_of(response) -> np.ndarray:
+    assert response.status_code == 200, response.text
+    assert response.headers["content-type"] == "application/octet-stream"
+    return np.frombuffer(response.content, np.float32).reshape(-1, 3)
+
+
+def assert_still_serving(http, ref):
+    x = random_coords(257, seed=99)
+    ref.check(rgb_of(post_raw(http, x, "second")), "second", x)
+
+
+def test_octet_stream_matches_reference(served):
+    _, http, ref = served
+    for material, n in (("first", 1), ("second", 1000), ("third", 4321)):
+        x = random_coords(n, seed=n, below_horizon=0.1)
+        ref.check(rgb_of(post_raw(http, x, material)), material, x)
+
+
+def test_vectors_layout_and_full_quality(served):
+    _, http, ref = served
+    x = random_coords(500, seed=3, layout="vectors")
+    ref.check(rgb_of(post_raw(http, x, layout="vectors", quality="full")), "first", x,
+              layout="vectors", quality="full")
+
+
+def test_zero_rows(served):
+    _, http, _ = served
+    r = post_raw(http, np.zeros((0, 6), np.float32))
+    assert rgb_of(r).shape == (0, 3)
+
+
+def test_npy_body_answers_npy(served):
+    _, http, ref = served
+    x = random_coords(300, seed=4)
+    buf = io.BytesIO()
+    np.save(buf, x)
+    r = http.post("/evaluate?material=first", content=buf.getvalue(),
+                  headers={"Content-Type": "application/x-npy"})
+    assert r.status_code == 200, r.text
+    assert r.headers["content-type"] == "application/x-npy"
+    ref.check(np.load(io.BytesIO(r.content)), "first", x)
+
+
+def test_json_body_answers_json(served):
+    _, http, ref = served
+    x = random_coords(20, seed=5)
+    r = http.post("/evaluate", json={"material": "third", "coords": x.tolist()})
+    assert r.status_code == 200, r.text
+    got = np.array(r.json()["rgb"], np.float32)
+    ref.check(got, "third", x.astype(np.float64).astype(np.float32))
+
+
+def test_accept_header_picks_the_answer_type(served):
+    _, http, ref = served
+    x = random_coords(10, seed=6)
+    r = http.post("/evaluate?material=first", content=x.tobytes(),
+                  headers={"Content-Type": "application/octet-stream", "Accept": "application/json"})
+    ref.check(np.array(r.json()["rgb"], np.float32), "first", x)
+    r = http.post("/evaluate", json={"material": "first", "coords": x.tolist()},
+                  headers={"Accept": "application/octet-stream"})
+    ref.check(rgb_of(r), "first", x)
+
+
+def test_coverage_mask_rows_cost_nothing(served):
+    server, http, ref = served
+    x = random_coords(1000, seed=7)
+    mask = np.random.default_rng(0).random(1000) < 0.3
+    x[~mask] = np.nan  # uncovered rows are never read, so garbage there is fine
+    rows_before = _rows_evaluated(http)
+    r = http.post("/evaluate?material=first", content=mask.astype(np.uint8).tobytes() + x.tobytes(),
+                  headers={"Content-Type": "application/octet-stream", "Mask-Length": "1000"})
+    got = rgb_of(r)
+    assert np.all(got[~mask] == 0)
+    ref.check(got[mask], "first", x[mask])
+    assert _rows_evaluated(http) - rows_before == mask.sum()
+    r = http.post("/evaluate", json={"material": "first", "coords": np.nan_to_num(x).tolist(),
+                                     "mask": mask.tolist()})
+    got = np.array(r.json()["rgb"], np.float32)
+    ref.check(got[mask], "first", x[mask])
+
+
+def _rows_evaluated(http) -> float:
+    text = http.get("/metrics").text
+    return sum(float(line.split()[-1]) for line in text.splitlines()
+               if line.startswith("mlvq_rows_evaluated_total{"))
+
+
+def test_materials_lists_everything(served):
+    _, http, _ = served
+    names = {m["name"]: m for m in http.get("/materials").json()["materials"]}
+    assert set(names) == {"first", "second", "third"}
+    assert names["third"]["set"] == "set_b" and names["third"]["width"] == 5
+
+
+@pytest.mark.parametrize("send, status, words", [
+    (lambda h: h.post("/evaluate?material=first", content=b"\0" * 25), 400,
+     ["25 bytes", "multiple of 24"]),
+    (lambda h: h.post("/evaluate?material=first&layout=vectors", content=b"\0" * 24), 400,
+     ["multiple of 32"]),
+    (lambda h: post_raw(h, _with(random_coords(10), 7, 3, np.nan)), 400,
+     ["row 7", "column 3", "phi_i", "finite"]),
+    (lambda h: post_raw(h, _with(random_coords(10), 2, 1, np.inf)), 400, ["row 2", "column 1"]),
+    (lambda h: post_raw(h, _with(random_coords(10), 4, 4, -0.5)), 400,
+     ["row 4", "theta_v", ">= 0"]),
+    (lambda h: post_raw(h, np.zeros((2, 8), np.float32), layout="vectors"), 400,
+     ["row 0", "zero vector"]),
+    (lambda h: post_raw(h, random_coords(3), "nope"), 404, ["unknown material 'nope'", "first"]),
+    (lambda h: post_raw(h, random_coords(3), quality="ultra"), 400, ["unknown quality 'ultra'"]),
+    (lambda h: post_raw(h, random_coords(3), layout="polar"), 400, ["unknown layout 'polar'"]),
+    (lambda h: h.post("/evaluate?material=first", content=b"\0" * (MAX_BODY + 24)), 413,
+     ["over the limit", str(MAX_BODY)]),
+    (lambda h: h.post("/evaluate", content=b"{bad json",
+                      headers={"Content-Type": "application/json"}), 400, ["not valid JSON"]),
+    (lambda h: h.post("/evaluate", json={"material": "first", "coords": [[1, 2, 3]]}), 400,
+     ["row 0 has 3 values", "expected 6"]),
+    (lambda h: h.post("/evaluate", json={"material": "first", "coords": [[0, 0, "a", 0, 0, 0]]}),
+     400, ["only numbers"]),
+    (lambda h: h.post("/evaluate", json={"coords": []}), 400, ["no material given"]),
+    (lambda h: h.post("/evaluate?material=first", content=_npy(np.zeros((2, 6), np.float64)),
+                      headers={"Content-Type": "application/x-npy"}), 400, ["<f8", "float32"]),
+    (lambda h: h.post("/evaluate?material=first", content=_npy(np.zeros((2, 5), np.float32)),
+                      headers={"Content-Type": "application/x-npy"}), 400, ["[2, 5]", "[N, 6]"]),
+    (lambda h: h.post("/evaluate?material=first", content=b"NOTNPY" * 10,
+                      headers={"Content-Type": "application/x-npy"}), 400, ["not a .npy"]),
+    (lambda h: h.post("/evaluate?material=first", content=b"\1" * 7 + b"\0" * 24,
+                      headers={"Mask-Length": "7"}), 400, ["mask has 7 entries", "(1)"]),
+    (lambda h: h.get("/nowhere"), 404, ["no route GET /nowhere"]),
+])
+def test_errors_are_clear_and_harmless(served, send, status, words):
+    _, http, ref = served
+    r = send(http)
+    assert r.status_code == status, r.text
+    message = r.json()["error"]
+    for word in words:
+        assert word in message, (word, message)
+    assert_still_serving(http, ref)
+
+
+def _with(x: np.ndarray, row: int, col: int, value: float) -> np.ndarray:
+    x = x.copy()
+    x[row, col] = value
+    return x
+
+
+def _npy(arr: np.ndarray) -> bytes:
+    buf = io.BytesIO()
+    np.save(buf, arr)
+    return buf.getvalue()
+
+
+def test_failures_are_counted(served):
+    _, http, _ = served
+    post_raw(http, random_coords(3), "nope")
+    text = http.get("/metrics").text
+    assert 'mlvq_request_failures_total{protocol="rest",status="404"}' in text
+
+
+def test_bearer_token(tmp_path):
+    path, mset = write_material_set(tmp_path)
+    config = ServiceConfig(materials=[str(path)], port=0, grpc_port=-1, backend="numpy",
+                           token="s3cret")
+    with ServerThread(config) as server, httpx.Client(base_url=server.url) as http:
+        x = random_coords(5)
+        assert http.get("/v2/health/ready").status_code == 200  # probes stay open
+        r = post_raw(http, x)
+        assert r.status_code == 401 and "bearer token" in r.json()["error"]
+        r = http.post("/evaluate?material=first", content=x.tobytes(),
+                      headers={"Authorization": "Bearer s3cret"})
+        Reference(mset).check(rgb_of(r), "first", x)
+        assert http.get("/metrics").status_code == 401
+
+
+def test_json_error_bodies_are_json(served):
+    _, http, _ = served
+    r = http.post("/evaluate?material=first", content=b"\0" * 5)
+    assert r.headers["content-type"].startswith("application/json")
+    assert json.loads(r.content)["error"]
