@@ -251,15 +251,15 @@ def create_app(config: ServiceConfig, core: Core | None = None) -> FastAPI:
         ok = core.ready and core.live
         return JSONResponse({"ready": ok}, 200 if ok else 503)
 
+    @app.get("/v2/models/stats")  # before /v2/models/{model}
+    async def all_stats() -> dict:
+        return {"model_stats": core.model_stats(None)}
+
     for prefix in ("/v2/models/{model}", "/v2/models/{model}/versions/{version}"):
         app.add_api_route(prefix, model_metadata, methods=["GET"])
         app.add_api_route(prefix + "/ready", model_ready, methods=["GET"])
         app.add_api_route(prefix + "/stats", model_stats, methods=["GET"])
         app.add_api_route(prefix + "/infer", infer, methods=["POST"])
-
-    @app.get("/v2/models/stats")
-    async def all_stats() -> dict:
-        return {"model_stats": core.model_stats(None)}
 
     @app.post("/v2/repository/index")
     async def repository_index(request: Request) -> list:
