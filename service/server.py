@@ -43,7 +43,10 @@ def serve(config: ServiceConfig) -> None:
             handler.setFormatter(JsonFormatter())
     logging.getLogger("mlvq").setLevel(min(logging.INFO, logging.getLogger().level or logging.INFO))
     server = uvicorn.Server(_uvicorn_config(config, create_app(config)))
-    server.run()
+    try:
+        server.run()
+    except KeyboardInterrupt:  # uvicorn re-raises Ctrl-C after its graceful shutdown
+        return
     if not server.started:
         raise SystemExit(1)  # start-up failed; uvicorn has logged why
 

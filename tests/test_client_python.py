@@ -1,0 +1,165 @@
+"""The Python client: chunked pipelined requests, masks, async, retries with backoff on 503 and
+lost connections, spreading over several URLs, errors, and the command line."""
+
+from __future__ import annotations
+
+import asyncio
+import subprocess
+import sys
+import threading
+
+import httpx
+import numpy as np
+import pytest
+
+from mlvq.clients import AsyncClient, Client, EvaluateError
+from mlvq.kernels import make_evaluator
+from mlvq.service.config import ServiceConfig
+from mlvq.service.server import ServerThread
+from mlvq.service.testing import Reference, available_backend, write_material_set
+from mlvq.testing import random_coords, random_material_set
+
+
+@pytest.fixture(scope="module")
+def served(tmp_path_factory):
+    path, mset = write_material_set(tmp_path_factory.mktemp("client"), seed=5)
+    config = ServiceConfig(materials=[str(path)], port=0, grpc_port=-1,
+                           backend=available_backend())
+    with ServerThread(config) as server:
+        yield server, Reference(mset)
+
+
+def test_sync_client_splits_and_pipelines(served):
+    server, ref = served
+    x = random_coords(10_001, seed=1)
+    before = server.core.stats("first").to_json()["inference_stats"]["success"]["count"]
+    with Client(server.url, chunk_rows=1000, concurrency=4) as client:
+        ref.check(client.evaluate("first", x), "first", x)
+        assert {m["name"] for m in client.materials()} == {"first", "second"}
+    after = server.core.stats("first").to_json()["inference_stats"]["success"]["count"]
+    assert after - before == 11  # ceil(10001 / 1000) requests
+
+
+def test_client_vectors_quality_and_mask(served):
+    server, ref = served
+    x = random_coords(3000, seed=2, layout="vectors")
+    mask = np.random.default_rng(1).random(3000) < 0.5
+    with Client(server.url, chunk_rows=512) as client:
+        got = client.evaluate("second", x, layout="vectors", quality="full", mask=mask)
+    assert np.all(got[~mask] == 0)
+    ref.check(got[mask], "second", x[mask], layout="vectors", quality="full")
+
+
+def test_async_client(served):
+    server, ref = served
+    xs = [random_coords(n, seed=n) for n in (1, 900, 4000)]
+
+    async def run():
+        async with AsyncClient(server.url, chunk_rows=1024, concurrency=3) as client:
+            return await asyncio.gather(*(client.evaluate("first", x) for x in xs))
+    for x, got in zip(xs, asyncio.run(run())):
+        ref.check(got, "first", x)
+
+
+def test_client_errors_are_not_retried(served):
+    server, _ = served
+    with Client(server.url, retries=3) as client:
+        with pytest.raises(EvaluateError, match="unknown material 'ghost'") as info:
+            client.evaluate("ghost", random_coords(5))
+        assert info.value.status == 404
+        bad = random_coords(5)
+        bad[3, 2] = np.nan
+        with pytest.raises(EvaluateError, match="row 3"):
+            client.evaluate("first", bad)
+        with pytest.raises(ValueError, match=r"\[N, 6\]"):
+            client.evaluate("first", np.zeros((3, 4), np.float32))
+
+
+# -- retries and several servers, against a scripted transport -----------------------------------
+
+class Scripted:
+    """A fake farm of servers: per host, a list of failures to give before answering."""
+
+    def __init__(self, failures: dict[str, list[str]]):
+        mset = random_material_set(3)
+        self.ev = make_evaluator(mset, "numpy", dtype=np.float32)
+        self.failures = {h: list(f) for h, f in failures.items()}
+        self.hits: list[str] = []
+        self.lock = threading.Lock()
+
+    def __call__(self, request: httpx.Request) -> httpx.Response:
+        host = request.url.host
+        with self.lock:
+            self.hits.append(host)
+            todo = self.failures.get(host, [])
+            failure = todo.pop(0) if todo else None
+        if failure == "down" or failure == "always":
+            if failure == "always":
+                self.failures[host].insert(0, "always")
+            raise httpx.ConnectError("connection refused", request=request)
+        if failure == "busy":
+            return httpx.Response(503, headers={"Retry-After": "0"},
+                                  json={"error": "the device queue is full"})
+        x = np.frombuffer(request.content, np.float32).reshape(-1, 6)
+        rgb = self.ev.evaluate(request.url.params["material"], x)
+        return httpx.Response(200, content=rgb.tobytes())
+
+    def reference(self, x: np.ndarray) -> np.ndarray:
+        return self.ev.evaluate("first", x)
+
+
+def test_retries_on_503_and_connection_loss():
+    farm = Scripted({"a": ["busy", "down", "busy"]})
+    x = random_coords(100, seed=3)
+    with Client("http://a", transport=httpx.MockTransport(farm), backoff_s=0.001) as client:
+        np.testing.assert_array_equal(client.evaluate("first", x), farm.reference(x))
+    assert farm.hits == ["a"] * 4
+
+
+def test_gives_up_after_the_retries():
+    farm = Scripted({"a": ["always"]})
+    with Client("http://a", transport=httpx.MockTransport(farm), retries=2,
+                backoff_s=0.001) as client:
+        with pytest.raises(EvaluateError, match="connection refused"):
+            client.evaluate("first", random_coords(3))
+    assert len(farm.hits) == 3
+
+
+def test_spreads_over_servers_and_fails_over():
+    farm = Scripted({"b": ["always"]})
+    x = random_coords(4000, seed=4)
+    urls = ["http://a", "http://b", "http://c"]
+    with Client(urls, transport=httpx.MockTransport(farm), chunk_rows=500,
+                backoff_s=0.001) as client:
+        np.testing.assert_array_equal(client.evaluate("first", x), farm.reference(x))
+    served = [h for h in farm.hits if h != "b"]
+    assert len(served) == 8 and set(served) == {"a", "c"}
+    assert "b" in farm.hits  # tried, and every chunk it refused went to the next server
+
+
+def test_async_client_retries():
+    farm = Scripted({"a": ["busy", "down"]})
+    x = random_coords(50, seed=5)
+
+    async def run():
+        async with AsyncClient("http://a", transport=httpx.MockTransport(farm),
+                               backoff_s=0.001) as client:
+            return await client.evaluate("first", x)
+    np.testing.assert_array_equal(asyncio.run(run()), farm.reference(x))
+
+
+def test_command_line(served, tmp_path):
+    server, ref = served
+    x = random_coords(2500, seed=6)
+    np.save(tmp_path / "in.npy", x)
+    proc = subprocess.run([sys.executable, "-m", "mlvq.clients", "--url", server.url,
+                           "--material", "first", "--coords", str(tmp_path / "in.npy"),
+                           "--out", str(tmp_path / "out.npy"), "--chunk-rows", "1000"],
+                          capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 0, proc.stderr
+    ref.check(np.load(tmp_path / "out.npy"), "first", x)
+    proc = subprocess.run([sys.executable, "-m", "mlvq.clients", "--url", server.url,
+                           "--material", "ghost", "--coords", str(tmp_path / "in.npy"),
+                           "--out", str(tmp_path / "out.npy")],
+                          capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 1 and "unknown material 'ghost'" in proc.stderr

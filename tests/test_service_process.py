@@ -1,0 +1,108 @@
+"""`mlvq serve` as a real process (uvicorn) on loopback: start, talk HTTP and gRPC, stop; and
+the packaged default material when no --material is given."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from importlib import resources
+
+import httpx
+import numpy as np
+import pytest
+
+from mlvq.clients import Client
+from mlvq.service.testing import Reference, available_backend, free_port, write_material_set
+from mlvq.testing import random_coords
+
+pytestmark = pytest.mark.slow
+
+
+def start(args: list[str], env: dict[str, str] | None = None) -> tuple[subprocess.Popen, int, int]:
+    """Start `mlvq serve` on free ports (retrying if a port was taken meanwhile)."""
+    for _ in range(3):
+        port, grpc_port = free_port(), free_port()
+        proc = subprocess.Popen([sys.executable, "-m", "mlvq", "serve", *args, "--port", str(port),
+                                 "--grpc-port", str(grpc_port)],
+                                env={**os.environ, **(env or {})}, stdout=subprocess.PIPE,
+                                stderr=subprocess.STDOUT, text=True)
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline and proc.poll() is None:
+            try:
+                if httpx.get(f"http://127.0.0.1:{port}/v2/health/ready", timeout=1).status_code == 200:
+                    return proc, port, grpc_port
+            except httpx.TransportError:
+                time.sleep(0.1)
+        output = stop(proc)
+        if "address already in use" not in output.lower():
+            raise AssertionError(f"mlvq serve did not become ready:\n{output}")
+    raise AssertionError("no free port pair after 3 tries")
+
+
+def stop(proc: subprocess.Popen) -> str:
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGINT)
+        try:
+            proc.wait(20)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+    return proc.stdout.read() if proc.stdout else ""
+
+
+def test_serve_process_end_to_end(tmp_path):
+    path, mset = write_material_set(tmp_path)
+    proc, port, grpc_port = start(["--material", str(path)],
+                                  {"MLVQ_BACKEND": available_backend(), "MLVQ_LOG_FORMAT": "json"})
+    try:
+        url = f"http://127.0.0.1:{port}"
+        ref = Reference(mset)
+        x = random_coords(3000, seed=1)
+        r = httpx.post(url + "/evaluate?material=first", content=x.tobytes(), timeout=30)
+        ref.check(np.frombuffer(r.content, np.float32).reshape(-1, 3), "first", x)
+        with Client(url, chunk_rows=700) as client:
+            ref.check(client.evaluate("second", x), "second", x)
+        import tritonclient.grpc as tgrpc
+        grpc_client = tgrpc.InferenceServerClient(f"127.0.0.1:{grpc_port}")
+        inp = tgrpc.InferInput("COORDS", list(x.shape), "FP32")
+        inp.set_data_from_numpy(x)
+        ref.check(grpc_client.infer("first", [inp]).as_numpy("RGB"), "first", x)
+        grpc_client.close()
+        assert "mlvq_dispatches_total" in httpx.get(url + "/metrics").text
+    finally:
+        output = stop(proc)
+    assert proc.returncode == 0, output
+    assert '"logger": "mlvq.service.core"' in output  # structured (JSON) logs
+
+
+def test_serve_without_material_uses_the_packaged_default():
+    default = resources.files("mlvq") / "data" / "default.mlvq"
+    if not default.is_file():
+        proc = subprocess.run([sys.executable, "-m", "mlvq", "serve", "--port", str(free_port()),
+                               "--grpc-port", "-1"], capture_output=True, text=True, timeout=60)
+        assert proc.returncode != 0
+        assert "default.mlvq is missing" in proc.stdout + proc.stderr
+        pytest.skip("mlvq/data/default.mlvq is not built yet; checked the clear error instead")
+    proc, port, _ = start([], {"MLVQ_BACKEND": available_backend()})
+    try:
+        materials = httpx.get(f"http://127.0.0.1:{port}/materials").json()["materials"]
+        assert materials and materials[0]["set"] == "default"
+        x = random_coords(100)
+        r = httpx.post(f"http://127.0.0.1:{port}/evaluate",
+                       params={"material": materials[0]["name"]}, content=x.tobytes())
+        assert r.status_code == 200 and len(r.content) == 100 * 12
+    finally:
+        stop(proc)
+
+
+def test_serve_rejects_a_broken_material_file(tmp_path):
+    bad = tmp_path / "broken.mlvq"
+    bad.write_bytes(b"not a zip")
+    proc = subprocess.run([sys.executable, "-m", "mlvq", "serve", "--material", str(bad),
+                           "--port", str(free_port()), "--grpc-port", "-1", "--backend", "numpy"],
+                          capture_output=True, text=True, timeout=60)
+    assert proc.returncode != 0
+    assert "broken.mlvq" in proc.stdout + proc.stderr and "ZIP" in proc.stdout + proc.stderr
