@@ -89,14 +89,21 @@ def _pick_device(spec: str | int | None):
 class Device:
     """One OpenCL device: context, in-order queue, program cache, allocated bytes."""
 
-    def __init__(self, spec: str | int | None = None, debug: bool | None = None):
+    def __init__(self, spec: str | int | None = None, debug: bool | None = None,
+                 profiling: bool = False):
         cl = _cl()
         self.cl = cl
         self.device = _pick_device(spec)
         self.context = cl.Context([self.device])
-        self.queue = cl.CommandQueue(self.context)
+        props = cl.command_queue_properties.PROFILING_ENABLE if profiling else 0
+        self.queue = cl.CommandQueue(self.context, properties=props)
+        self.profiling = profiling
         self.debug = bool(int(os.environ.get("MLVQ_CL_DEBUG", "0"))) if debug is None else debug
         self.name = f"{self.device.platform.name.strip()}: {self.device.name.strip()}"
+        # CPUs decode several rows per work-item as OpenCL vectors (SIMD math, overlapped
+        # reads); GPUs one row per lane.
+        is_gpu = bool(self.device.type & cl.device_type.GPU)
+        self.rows_per_item = int(os.environ.get("MLVQ_ROWS_PER_ITEM", 1 if is_gpu else 8))
         self.max_alloc = int(self.device.max_mem_alloc_size)
         self.global_mem = int(self.device.global_mem_size)
         self.allocated_bytes = 0
@@ -152,6 +159,9 @@ def _common_defines(mset: MaterialSet) -> dict[str, str]:
          "KR_CR": _f32_literal(colour.KR_CR), "KG_CB": _f32_literal(colour.KG_CB),
          "KG_CR": _f32_literal(colour.KG_CR), "KB_CB": _f32_literal(colour.KB_CB),
          "YUV_V_MIN": _f32_literal(colour.V_MIN)}
+    scale = g.n_phi / pm.TWO_PI  # N_PHI / 2pi as hi + lo, for taps_cyclic's exact product
+    d["PHI_SCALE_HI"] = _f32_literal(scale)
+    d["PHI_SCALE_LO"] = _f32_literal(scale - float(np.float32(scale)))
     for r, row in enumerate("RGB"):
         for k in range(3):
             d[f"XYZ_{row}{k}"] = _f32_literal(colour.XYZ_TO_RGB[r, k])
@@ -219,6 +229,7 @@ def device_layout(mset: MaterialSet) -> tuple[dict[str, np.ndarray], dict[str, _
 
 
 KERNEL_ARRAYS = ("p4", "p3", "p2", "p1", "i2", "i1c")
+ROWS_PER_ITEM = (1, 4, 8, 16)  # the kernel's VW (cl/simd.h)
 
 
 class OpenCLEvaluator:
@@ -229,16 +240,21 @@ class OpenCLEvaluator:
     backend = "opencl"
 
     def __init__(self, materials: MaterialSet, device: Device | str | int | None = None,
-                 local_size: int | None = None):
+                 local_size: int | None = None, rows_per_item: int | None = None):
         materials.validate()
         self.materials = materials
         self.device = device if isinstance(device, Device) else Device(device)
         self.local_size = local_size
+        self.rows_per_item = rows_per_item or self.device.rows_per_item
+        if self.rows_per_item not in ROWS_PER_ITEM:
+            raise ValueError(f"rows_per_item must be one of {ROWS_PER_ITEM}")
         self._defines = _common_defines(materials)
         arrays, self._placed = device_layout(materials)
         self._buffers = {name: self.device.buffer(arr, name) for name, arr in arrays.items()}
         self.resident_bytes = sum(b.size for b in self._buffers.values())
         self._io: dict[str, Any] = {}  # reusable coordinate/result buffers, grown on demand
+        # rows, host seconds of the last dispatch (copies included) and, on a profiling
+        # device, the kernel's own seconds
         self.last_dispatch: dict[str, float] = {}
 
     # -- resources -----------------------------------------------------------------------------
@@ -270,7 +286,8 @@ class OpenCLEvaluator:
         self._kernel(get_preset(quality), layout)
 
     def _kernel(self, preset: Preset, layout: str):
-        return self.device.kernel({**self._defines, **_preset_defines(preset, layout)})
+        return self.device.kernel({**self._defines, **_preset_defines(preset, layout),
+                                   "VW": str(self.rows_per_item)})
 
     # -- evaluation ----------------------------------------------------------------------------
     def evaluate(self, material: str, coords: np.ndarray, quality: str = "standard",
@@ -309,11 +326,15 @@ class OpenCLEvaluator:
                       np.uint32(placed.width), np.uint32(placed.height),
                       np.float32(placed.rgb_scale), *(b[k] for k in KERNEL_ARRAYS))
         local = self.local_size
-        global_size = n if local is None else -(-n // local) * local
+        items = -(-n // self.rows_per_item)
+        global_size = items if local is None else -(-items // local) * local
         event = cl.enqueue_nd_range_kernel(queue, kern, (global_size,),
                                            None if local is None else (local,))
         if self.device.debug:
             queue.finish()
         cl.enqueue_copy(queue, out, obuf, is_blocking=True)
         t1 = time.perf_counter()
-        self.last_dispatch = {"rows": n, "seconds": t1 - t0, "kernel_event": event}
+        timing = {"rows": float(n), "seconds": t1 - t0}
+        if self.device.profiling:
+            timing["kernel_seconds"] = (event.profile.end - event.profile.start) * 1e-9
+        self.last_dispatch = timing

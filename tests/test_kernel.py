@@ -23,13 +23,21 @@ MATERIALS = {"first": (9, 7), "second": (16, 16), "one-texel": (1, 1)}
 
 
 @pytest.fixture(scope="module", params=sorted(MATERIAL_KINDS))
-def case(request, device):
+def material_kind(request, device):
     model, grid = MATERIAL_KINDS[request.param]
     mset = random_material_set(sorted(MATERIAL_KINDS).index(request.param), color_model=model,
                                grid=grid, materials=MATERIALS)
-    kernel = OpenCLEvaluator(mset, device)
-    yield request.param, mset, kernel, ReferenceEvaluator(mset)
-    kernel.release()
+    kernels = {vw: OpenCLEvaluator(mset, device, rows_per_item=vw) for vw in (1, 8)}
+    yield request.param, mset, kernels, ReferenceEvaluator(mset)
+    for kernel in kernels.values():
+        kernel.release()
+
+
+# VW = 1 is the GPU form (one row per work-item), 8 the CPU form (rows as OpenCL vectors).
+@pytest.fixture(params=[1, 8], ids=["vw1", "vw8"])
+def case(request, material_kind):
+    name, mset, kernels, ref = material_kind
+    return f"{name}/vw{request.param}", mset, kernels[request.param], ref
 
 
 @pytest.mark.parametrize("quality", sorted(PRESETS))

@@ -1,4 +1,4 @@
-/* The MLVQ decode (DESIGN.md section 4): one work-item per query row.
+/* The MLVQ decode (DESIGN.md section 4): each work-item decodes VW consecutive rows (simd.h).
  *
  * Device layout (repacked at load by kernels/opencl.py; offsets are element offsets, so no
  * multiply by a row length happens here):
@@ -11,56 +11,101 @@
  *   i2   uint  [NI2 * N_ALPHA]            (I1 row * N_BETA)
  *   i1c  float2 [NI1 * N_BETA]            (C[I1]) -- the C table folded in
  *
- * Build-time defines: the grid (N_PHI, N_THETA, N_ALPHA, N_BETA, BETA_SINE), COLOR_YUV, the
- * preset (BILINEAR_TEXEL, NEAREST_VIEW, NEAREST_LIGHT), LAYOUT_VECTORS and the horizon constants.
+ * Build-time defines: VW, the grid (N_PHI, N_THETA, N_ALPHA, N_BETA, BETA_SINE), COLOR_YUV and
+ * its constants, the preset (BILINEAR_TEXEL, NEAREST_VIEW, NEAREST_LIGHT), LAYOUT_VECTORS and the
+ * constants of parametrization.h.
  */
 #include "parametrization.h"
 
 #define VIEW_TAPS (NEAREST_VIEW ? 1 : 2)
 #define LIGHT_TAPS (NEAREST_LIGHT ? 1 : 2)
 
-inline float tap_weight(taps_t t, int k) { return k == 0 ? 1.0f - t.w : t.w; }
-inline uint tap_index(taps_t t, int k) { return k == 0 ? t.i0 : t.i1; }
+inline floatV tap_weight(taps_t t, int k) { return k == 0 ? 1.0f - t.w : t.w; }
+inline uintV tap_index(taps_t t, int k) { return k == 0 ? t.i0 : t.i1; }
 
-inline float3 to_rgb(float y, float c1, float c2)
+typedef struct { floatV r, g, b; } rgbV;
+
+inline rgbV to_rgb(floatV y, floatV c1, floatV c2)
 {
+    rgbV o;
 #if COLOR_YUV
-    if (!(c2 > YUV_V_MIN && y > 0.0f)) return (float3)(0.0f);
-    const float q = y / (4.0f * c2);
-    const float X = 9.0f * c1 * q;
-    const float Z = (12.0f - 3.0f * c1 - 20.0f * c2) * q;
-    return (float3)(XYZ_R0 * X + XYZ_R1 * y + XYZ_R2 * Z,
-                    XYZ_G0 * X + XYZ_G1 * y + XYZ_G2 * Z,
-                    XYZ_B0 * X + XYZ_B1 * y + XYZ_B2 * Z);
+    const intV ok = (c2 > YUV_V_MIN) & (y > 0.0f);
+    const floatV q = select((floatV)(0.0f), y / (4.0f * c2), ok);
+    const floatV X = 9.0f * c1 * q;
+    const floatV Y = select((floatV)(0.0f), y, ok);
+    const floatV Z = (12.0f - 3.0f * c1 - 20.0f * c2) * q;
+    o.r = XYZ_R0 * X + XYZ_R1 * Y + XYZ_R2 * Z;
+    o.g = XYZ_G0 * X + XYZ_G1 * Y + XYZ_G2 * Z;
+    o.b = XYZ_B0 * X + XYZ_B1 * Y + XYZ_B2 * Z;
 #else
-    return (float3)(y + KR_CR * c2, y - KG_CB * c1 - KG_CR * c2, y + KB_CB * c1);
+    o.r = y + KR_CR * c2;
+    o.g = y - KG_CB * c1 - KG_CR * c2;
+    o.b = y + KB_CB * c1;
+#endif
+    o.r = fmax(o.r, 0.0f);
+    o.g = fmax(o.g, 0.0f);
+    o.b = fmax(o.b, 0.0f);
+    return o;
+}
+
+/* One m entry per lane: luminance over P2/P1, chrominance over I2/I1/C, to clamped linear RGB. */
+inline rgbV decode_entry(uintV p2_row, uintV i2_row, intV m, taps_t ta, taps_t tb,
+                         __global const uint2 *restrict p2, __global const float *restrict p1,
+                         __global const uint *restrict i2, __global const float2 *restrict i1c)
+{
+    floatV y = 0.0f, c1 = 0.0f, c2 = 0.0f;
+    for (int a = 0; a < LIGHT_TAPS; ++a) {
+        const floatV wa = tap_weight(ta, a);
+        const uintV ia = tap_index(ta, a);
+        uintV p1_row, s2_bits;
+        gather_u2(p2, p2_row + ia, m, &p1_row, &s2_bits);
+        const uintV i1_row = gather_u(i2, i2_row + ia, m);
+        floatV ya = 0.0f, c1a = 0.0f, c2a = 0.0f;
+        for (int b = 0; b < LIGHT_TAPS; ++b) {
+            const floatV wb = tap_weight(tb, b);
+            const uintV ib = tap_index(tb, b);
+            floatV cb, cr;
+            ya += wb * gather_f(p1, p1_row + ib, m);
+            gather_f2(i1c, i1_row + ib, m, &cb, &cr);
+            c1a += wb * cb;
+            c2a += wb * cr;
+        }
+        y += wa * as_floatV(s2_bits) * ya;
+        c1 += wa * c1a;
+        c2 += wa * c2a;
+    }
+    return to_rgb(y, c1, c2);
+}
+
+/* Column k of the VW rows starting at `first`; rows past the end read as NaN (invalid). */
+inline void load_rows(__global const float *restrict coords, uint first, uint n_rows, floatV *x)
+{
+#if VW == 1
+    for (int k = 0; k < ROW_WIDTH; ++k) x[k] = coords[(size_t)first * ROW_WIDTH + k];
+#else
+    for (int k = 0; k < ROW_WIDTH; ++k) {
+#define LOAD_LANE(l) x[k].s##l = first + 0x##l < n_rows \
+        ? coords[(size_t)(first + 0x##l) * ROW_WIDTH + k] : NAN;
+        LANES(LOAD_LANE)
+#undef LOAD_LANE
+    }
 #endif
 }
 
-/* One m entry: luminance over P2/P1, chrominance over I2/I1/C, to clamped linear RGB. */
-inline float3 decode_entry(uint4 e, taps_t ta, taps_t tb,
-                           __global const uint2 *restrict p2, __global const float *restrict p1,
-                           __global const uint *restrict i2, __global const float2 *restrict i1c)
+inline void store_rows(__global float *restrict rgb, uint first, uint n_rows, rgbV o)
 {
-    float y = 0.0f;
-    float2 c = (float2)(0.0f);
-    for (int a = 0; a < LIGHT_TAPS; ++a) {
-        const float wa = tap_weight(ta, a);
-        const uint ia = tap_index(ta, a);
-        const uint2 l = p2[e.x + ia];
-        const uint ch = i2[e.y + ia];
-        float ya = 0.0f;
-        float2 ca = (float2)(0.0f);
-        for (int b = 0; b < LIGHT_TAPS; ++b) {
-            const float wb = tap_weight(tb, b);
-            const uint ib = tap_index(tb, b);
-            ya += wb * p1[l.x + ib];
-            ca += wb * i1c[ch + ib];
-        }
-        y += wa * as_float(l.y) * ya;
-        c += wa * ca;
-    }
-    return fmax(to_rgb(y, c.x, c.y), (float3)(0.0f));
+#if VW == 1
+    __global float *out = rgb + (size_t)first * 3;
+    out[0] = o.r;
+    out[1] = o.g;
+    out[2] = o.b;
+#else
+#define STORE_LANE(l) if (first + 0x##l < n_rows) { \
+        __global float *out = rgb + (size_t)(first + 0x##l) * 3; \
+        out[0] = o.r.s##l; out[1] = o.g.s##l; out[2] = o.b.s##l; }
+    LANES(STORE_LANE)
+#undef STORE_LANE
+#endif
 }
 
 __kernel void mlvq_decode(__global const float *restrict coords, __global float *restrict rgb,
@@ -71,16 +116,17 @@ __kernel void mlvq_decode(__global const float *restrict coords, __global float 
                           __global const uint2 *restrict p2, __global const float *restrict p1,
                           __global const uint *restrict i2, __global const float2 *restrict i1c)
 {
-    const uint row = get_global_id(0);
-    if (row >= n_rows) return;
+    const uint first = get_global_id(0) * VW;
+    if (first >= n_rows) return;
 
+    floatV x[ROW_WIDTH];
+    load_rows(coords, first, n_rows, x);
     onion_t q;
-    const int status = load_query(coords + (size_t)row * ROW_WIDTH, &q);
-    float3 sum = (float3)(0.0f);
-    if (status == ROW_INVALID) {
-        sum = (float3)(NAN);
-    } else if (status == ROW_VISIBLE) {  /* below the horizon: 0, and no codebook is read */
-        const taps_t tp = taps_cyclic(q.phi_v, N_PHI, NEAREST_VIEW);
+    load_query(x, &q);
+    const intV m = q.visible;  /* below the horizon: 0, and no codebook is read */
+    rgbV sum = {0.0f, 0.0f, 0.0f};
+    if (ANY(m)) {
+        const taps_t tp = taps_cyclic(q.phi_v, NEAREST_VIEW);
         const taps_t tq = taps_linear(axis_position(q.theta_v, 0.0f, MLVQ_HALF_PI_F, N_THETA),
                                       N_THETA, NEAREST_VIEW);
         const taps_t ta = taps_linear(axis_position(q.alpha, -MLVQ_HALF_PI_F, MLVQ_HALF_PI_F, N_ALPHA),
@@ -88,37 +134,43 @@ __kernel void mlvq_decode(__global const float *restrict coords, __global float 
         const taps_t tb = taps_linear(beta_position(&q), N_BETA, NEAREST_LIGHT);
 
 #if BILINEAR_TEXEL
-        const float s = q.u * (float)width - 0.5f, t = q.v * (float)height - 0.5f;
-        const float s0 = floor(s), t0 = floor(t);
-        const float ws = s - s0, wt = t - t0;
-        /* s0 >= -1, so adding the size before the modulo keeps it non-negative */
-        const uint i0 = (uint)((int)s0 + (int)width) % width, i1 = (i0 + 1) % width;
-        const uint j0 = (uint)((int)t0 + (int)height) % height, j1 = (j0 + 1) % height;
-        const uint texel[4] = {j0 * width + i0, j0 * width + i1, j1 * width + i0, j1 * width + i1};
-        const float texel_w[4] = {(1 - ws) * (1 - wt), ws * (1 - wt), (1 - ws) * wt, ws * wt};
+        const floatV s = q.u * (float)width - 0.5f, t = q.v * (float)height - 0.5f;
+        const floatV s0 = floor(s), t0 = floor(t);
+        const floatV ws = s - s0, wt = t - t0;
+        /* s0, t0 >= -1, so adding the size before the modulo keeps them non-negative */
+        const uintV i0 = convert_uintV(convert_intV(s0) + (int)width) % width, i1 = (i0 + 1) % width;
+        const uintV j0 = convert_uintV(convert_intV(t0) + (int)height) % height, j1 = (j0 + 1) % height;
+        const uintV texel[4] = {j0 * width + i0, j0 * width + i1, j1 * width + i0, j1 * width + i1};
+        const floatV texel_w[4] = {(1.0f - ws) * (1.0f - wt), ws * (1.0f - wt), (1.0f - ws) * wt, ws * wt};
         for (int k = 0; k < 4; ++k) {
 #else
-        const uint texel[1] = {texel_floor(q.v, height) * width + texel_floor(q.u, width)};
-        const float texel_w[1] = {1.0f};
+        const uintV texel[1] = {texel_floor(q.v, height) * width + texel_floor(q.u, width)};
+        const floatV texel_w[1] = {1.0f};
         {
             const int k = 0;
 #endif
-            const uint2 e6 = p6[p6_offset + texel[k]];
-            const float w6 = texel_w[k] * as_float(e6.y);
+            uintV p4_row, s6_bits;
+            gather_u2(p6, p6_offset + texel[k], m, &p4_row, &s6_bits);
+            const floatV w6 = texel_w[k] * as_floatV(s6_bits);
             for (int p = 0; p < VIEW_TAPS; ++p) {
-                const uint2 e4 = p4[e6.x + tap_index(tp, p)];
-                const float w4 = w6 * tap_weight(tp, p) * as_float(e4.y);
+                uintV p3_row, s4_bits;
+                gather_u2(p4, p4_row + tap_index(tp, p), m, &p3_row, &s4_bits);
+                const floatV w4 = w6 * tap_weight(tp, p) * as_floatV(s4_bits);
                 for (int r = 0; r < VIEW_TAPS; ++r) {
-                    const uint4 e3 = p3[e4.x + tap_index(tq, r)];
-                    const float w3 = w4 * tap_weight(tq, r) * as_float(e3.z);
-                    sum += w3 * decode_entry(e3, ta, tb, p2, p1, i2, i1c);
+                    uintV p2_row, i2_row, s3_bits;
+                    gather_u4(p3, p3_row + tap_index(tq, r), m, &p2_row, &i2_row, &s3_bits);
+                    const floatV w3 = w4 * tap_weight(tq, r) * as_floatV(s3_bits);
+                    const rgbV c = decode_entry(p2_row, i2_row, m, ta, tb, p2, p1, i2, i1c);
+                    sum.r += w3 * c.r;
+                    sum.g += w3 * c.g;
+                    sum.b += w3 * c.b;
                 }
             }
         }
-        sum *= rgb_scale;
     }
-    __global float *out = rgb + (size_t)row * 3;
-    out[0] = sum.x;
-    out[1] = sum.y;
-    out[2] = sum.z;
+    const floatV nan_or_zero = select((floatV)(0.0f), (floatV)(NAN), q.valid == 0);
+    sum.r = select(nan_or_zero, sum.r * rgb_scale, m);
+    sum.g = select(nan_or_zero, sum.g * rgb_scale, m);
+    sum.b = select(nan_or_zero, sum.b * rgb_scale, m);
+    store_rows(rgb, first, n_rows, sum);
 }

@@ -1,157 +1,165 @@
-/* Coordinates to grid positions (DESIGN.md sections 1-3), float32.
+/* Coordinates to grid positions (DESIGN.md sections 1-3), float32, VW rows at a time.
  *
- * Line for line the function of kernels/parametrization.py; see there for why each form is the
- * stable one. Build-time defines: N_PHI, N_THETA, N_ALPHA, N_BETA, BETA_SINE, LAYOUT_VECTORS,
- * HORIZON_THETA (largest float theta not below the horizon), HORIZON_EPS, POLE_EPS.
+ * The function of kernels/parametrization.py; see there for why each form is the stable one.
+ * Build-time defines: N_PHI, N_THETA, N_ALPHA, N_BETA, BETA_SINE, LAYOUT_VECTORS,
+ * HORIZON_THETA (largest float theta not below the horizon), HORIZON_EPS, POLE_EPS,
+ * PHI_SCALE_HI + PHI_SCALE_LO (N_PHI / 2pi as a float pair).
  */
 #ifndef MLVQ_PARAMETRIZATION_H
 #define MLVQ_PARAMETRIZATION_H
 
-#define MLVQ_PI_F 3.14159265358979323846f
-#define MLVQ_HALF_PI_F 1.57079632679489661923f
-#define MLVQ_TWO_PI_F 6.28318530717958647692f
+#include "simd.h"
 
-enum row_status { ROW_VISIBLE = 0, ROW_BELOW_HORIZON = 1, ROW_INVALID = 2 };
+#define MLVQ_HALF_PI_F 1.57079632679489661923f
 
 typedef struct {
-    float u, v;        /* wrapped to [0, 1) */
-    float phi_v;       /* [0, 2 pi) */
-    float theta_v;     /* [0, pi/2] */
-    float alpha, beta; /* [-pi/2, pi/2] */
-    float sin_beta;
+    floatV u, v;        /* wrapped to [0, 1) */
+    floatV phi_v;       /* any real angle; taps_cyclic reduces it */
+    floatV theta_v;     /* [0, pi/2] */
+    floatV alpha;       /* [-pi/2, pi/2] */
+    floatV beta_axis;   /* beta ("angle" spacing) or sin(beta) ("sine" spacing) */
+    intV valid;         /* finite, theta >= 0, non-zero vectors */
+    intV visible;       /* valid and not below the horizon */
 } onion_t;
 
 /* x modulo 1 into [0, 1); a tiny negative x that rounds to 1 stands for the last texel. */
-inline float wrap_unit(float x)
+inline floatV wrap_unit(floatV x)
 {
-    const float f = x - floor(x);
-    return f >= 1.0f ? 0x1.fffffep-1f : f;
+    const floatV f = x - floor(x);
+    return select(f, (floatV)(0x1.fffffep-1f), f >= 1.0f);
 }
 
-/* The angle with sine s and cosine c, in [0, 2 pi). */
-inline float reduce_angle(float s, float c)
+/* alpha and the beta axis from (a, b, c) with a^2 + b^2 + c^2 = 1 (up to rounding). */
+inline void alpha_beta(floatV a, floatV b, floatV c, onion_t *q)
 {
-    float a = atan2(s, c);
-    if (a < 0.0f) a += MLVQ_TWO_PI_F;
-    return a >= MLVQ_TWO_PI_F ? 0.0f : a;
-}
-
-inline void alpha_beta(float a, float b, float c, onion_t *q)
-{
-    const float h = hypot(a, c);
-    const float norm = hypot(h, b);
+    const floatV h = sqrt(a * a + c * c);
     q->alpha = atan2(-a, c);
-    q->beta = atan2(b, h);
-    q->sin_beta = norm > 0.0f ? b / norm : 0.0f;
+#if BETA_SINE
+    const floatV norm = sqrt(h * h + b * b);
+    q->beta_axis = select((floatV)(0.0f), b / norm, norm > 0.0f);
+#else
+    q->beta_axis = atan2(b, h);
+#endif
 }
 
 #if LAYOUT_VECTORS
 #define ROW_WIDTH 8
-/* (u, v, wi.xyz, wv.xyz); vectors need not be unit length. */
-inline int load_query(__global const float *x, onion_t *q)
+/* (u, v, wi.xyz, wv.xyz); vectors need not be unit length. x[k] holds column k of VW rows. */
+inline void load_query(const floatV *x, onion_t *q)
 {
-    const float3 wi = (float3)(x[2], x[3], x[4]);
-    const float3 wv = (float3)(x[5], x[6], x[7]);
-    const float ni = hypot(hypot(wi.x, wi.y), wi.z);
-    const float nv = hypot(hypot(wv.x, wv.y), wv.z);
-    if (!(isfinite(x[0]) && isfinite(x[1]) && isfinite(ni) && isfinite(nv) && ni > 0.0f && nv > 0.0f))
-        return ROW_INVALID;
-    if (wi.z < -HORIZON_EPS * ni || wv.z < -HORIZON_EPS * nv) return ROW_BELOW_HORIZON;
+    const floatV ni = hypot(hypot(x[2], x[3]), x[4]);
+    const floatV nv = hypot(hypot(x[5], x[6]), x[7]);
+    q->valid = isfinite(x[0]) & isfinite(x[1]) & isfinite(ni) & isfinite(nv) & (ni > 0.0f) & (nv > 0.0f);
+    q->visible = q->valid & (x[4] >= -HORIZON_EPS * ni) & (x[7] >= -HORIZON_EPS * nv);
     q->u = wrap_unit(x[0]);
     q->v = wrap_unit(x[1]);
-    const float rho = hypot(wv.x, wv.y);
-    const int pole = rho <= POLE_EPS * nv;
-    const float cos_pv = pole ? 1.0f : wv.x / rho;
-    const float sin_pv = pole ? 0.0f : wv.y / rho;
-    q->theta_v = fmin(atan2(rho, fmax(wv.z, 0.0f)), MLVQ_HALF_PI_F);
-    q->phi_v = reduce_angle(sin_pv, cos_pv);
-    alpha_beta(wi.x * cos_pv + wi.y * sin_pv, wi.y * cos_pv - wi.x * sin_pv, fmax(wi.z, 0.0f), q);
-    return ROW_VISIBLE;
+    const floatV rho = hypot(x[5], x[6]);
+    const intV pole = rho <= POLE_EPS * nv;
+    const floatV safe_rho = select(rho, (floatV)(1.0f), pole);
+    const floatV cos_pv = select(x[5] / safe_rho, (floatV)(1.0f), pole);
+    const floatV sin_pv = select(x[6] / safe_rho, (floatV)(0.0f), pole);
+    q->theta_v = fmin(atan2(rho, fmax(x[7], 0.0f)), MLVQ_HALF_PI_F);
+    q->phi_v = atan2(sin_pv, cos_pv);
+    const floatV inv = 1.0f / select(ni, (floatV)(1.0f), ni == 0.0f);
+    const floatV wx = x[2] * inv, wy = x[3] * inv, wz = x[4] * inv;
+    alpha_beta(wx * cos_pv + wy * sin_pv, wy * cos_pv - wx * sin_pv, fmax(wz, 0.0f), q);
 }
 #else
 #define ROW_WIDTH 6
 /* (u, v, theta_i, phi_i, theta_v, phi_v). d = phi_i - phi_v is kept exact as d_hi + d_lo
  * (two-difference), so cos d and sin d stay accurate relative to themselves near their zeros
  * (the onion's pole at beta = +-pi/2) and for huge phi. */
-inline int load_query(__global const float *x, onion_t *q)
+inline void load_query(const floatV *x, onion_t *q)
 {
-    const float ti = x[2], pi = x[3], tv = x[4], pv = x[5];
-    if (!(isfinite(x[0]) && isfinite(x[1]) && isfinite(ti) && isfinite(pi) && isfinite(tv)
-          && isfinite(pv) && ti >= 0.0f && tv >= 0.0f))
-        return ROW_INVALID;
-    if (ti > HORIZON_THETA || tv > HORIZON_THETA) return ROW_BELOW_HORIZON;
+    const floatV ti = x[2], pi = x[3], tv = x[4], pv = x[5];
+    q->valid = isfinite(x[0]) & isfinite(x[1]) & isfinite(ti) & isfinite(pi) & isfinite(tv)
+               & isfinite(pv) & (ti >= 0.0f) & (tv >= 0.0f);
+    q->visible = q->valid & (ti <= HORIZON_THETA) & (tv <= HORIZON_THETA);
     q->u = wrap_unit(x[0]);
     q->v = wrap_unit(x[1]);
     q->theta_v = fmin(tv, MLVQ_HALF_PI_F);
-    float cos_ti, cos_dh, cos_pv;
-    const float sin_ti = sincos(fmin(ti, MLVQ_HALF_PI_F), &cos_ti);
-    const float d_hi = pi - pv;
-    const float back = d_hi - pi;
-    const float d_lo = (pi - (d_hi - back)) - (pv + back);
-    const float sin_dh = sincos(d_hi, &cos_dh);
-    const float sin_pv = sincos(pv, &cos_pv);
-    q->phi_v = reduce_angle(sin_pv, cos_pv);
+    q->phi_v = pv;
+    floatV cos_ti, cos_dh;
+    const floatV sin_ti = sincos(fmin(ti, MLVQ_HALF_PI_F), &cos_ti);
+    const floatV d_hi = pi - pv;
+    const floatV back = d_hi - pi;
+    const floatV d_lo = (pi - (d_hi - back)) - (pv + back);
+    const floatV sin_dh = sincos(d_hi, &cos_dh);
     alpha_beta(sin_ti * (cos_dh - sin_dh * d_lo), sin_ti * (sin_dh + cos_dh * d_lo),
                fmax(cos_ti, 0.0f), q);
-    return ROW_VISIBLE;
 }
 #endif
 
 /* -- positions on the grids ------------------------------------------------------------------ */
 
 typedef struct {
-    uint i0, i1; /* sample indices (equal in nearest mode) */
-    float w;     /* weight of i1; i0 gets 1 - w */
+    uintV i0, i1; /* sample indices (equal in nearest mode) */
+    floatV w;     /* weight of i1; i0 gets 1 - w */
 } taps_t;
 
 /* t on an axis of n >= 2 samples, clamped; nearest: the closer sample, ties to the lower. */
-inline taps_t taps_linear(float t, uint n, int nearest)
+inline taps_t taps_linear(floatV t, uint n, int nearest)
 {
     t = clamp(t, 0.0f, (float)(n - 1));
-    const float f = fmin(floor(t), (float)(n - 2));
-    const float w = t - f;
+    const floatV f = fmin(floor(t), (float)(n - 2));
     taps_t r;
-    r.i0 = (uint)f;
-    r.i1 = r.i0 + 1;
-    r.w = w;
-    if (nearest) { r.i0 = r.i1 = w > 0.5f ? r.i1 : r.i0; r.w = 0.0f; }
-    return r;
-}
-
-/* phi in [0, 2 pi) on the cyclic grid k * 2 pi / n. */
-inline taps_t taps_cyclic(float phi, uint n, int nearest)
-{
-    const float t = phi * ((float)n / MLVQ_TWO_PI_F);
-    const float f = floor(t);
-    taps_t r;
-    r.i0 = f >= (float)n ? 0u : (uint)f;
-    r.i1 = r.i0 + 1 == n ? 0u : r.i0 + 1;
     r.w = t - f;
-    if (nearest) { r.i0 = r.i1 = r.w > 0.5f ? r.i1 : r.i0; r.w = 0.0f; }
+    r.i0 = convert_uintV(f);
+    r.i1 = r.i0 + 1;
+    if (nearest) {
+        r.i0 = r.i1 = select(r.i0, r.i1, convert_uintV(r.w > 0.5f));
+        r.w = 0.0f;
+    }
     return r;
 }
 
-inline float axis_position(float x, float lo, float hi, uint n)
+/* Any angle phi on the cyclic grid k * 2pi / N_PHI. t = phi * N_PHI / 2pi is formed as an
+ * exact product plus its rounding error (fma), so a huge phi keeps its fraction. */
+inline taps_t taps_cyclic(floatV phi, int nearest)
+{
+    const floatV p = phi * PHI_SCALE_HI;
+    const floatV err = fma(phi, (floatV)(PHI_SCALE_HI), -p) + phi * PHI_SCALE_LO;
+    floatV f = floor(p);
+    floatV w = (p - f) + err;                   /* p - f is exact */
+    f = select(f, f - 1.0f, w < 0.0f);
+    w = select(w, w + 1.0f, w < 0.0f);
+    f = select(f, f + 1.0f, w >= 1.0f);
+    w = select(w, w - 1.0f, w >= 1.0f);
+    /* |f| < 2^24 here for any |phi| < 2^24 / N_PHI; the index is f modulo N_PHI */
+    intV k = convert_intV(f) % (int)N_PHI;
+    k = select(k, k + (int)N_PHI, k < 0);
+    taps_t r;
+    r.i0 = convert_uintV(k);
+    r.i1 = select(r.i0 + 1, (uintV)(0u), convert_uintV(r.i0 + 1 == N_PHI));
+    r.w = w;
+    if (nearest) {
+        r.i0 = r.i1 = select(r.i0, r.i1, convert_uintV(w > 0.5f));
+        r.w = 0.0f;
+    }
+    return r;
+}
+
+inline floatV axis_position(floatV x, float lo, float hi, uint n)
 {
     return (x - lo) * ((float)(n - 1) / (hi - lo));
 }
 
-inline float beta_position(const onion_t *q)
+inline floatV beta_position(const onion_t *q)
 {
 #if BETA_SINE
-    return axis_position(q->sin_beta, -1.0f, 1.0f, N_BETA);
+    return axis_position(q->beta_axis, -1.0f, 1.0f, N_BETA);
 #else
-    return axis_position(q->beta, -MLVQ_HALF_PI_F, MLVQ_HALF_PI_F, N_BETA);
+    return axis_position(q->beta_axis, -MLVQ_HALF_PI_F, MLVQ_HALF_PI_F, N_BETA);
 #endif
 }
 
 /* floor(x * size) exactly for x in [0, 1): fma finds the products that rounded up to an integer. */
-inline uint texel_floor(float x, uint size)
+inline uintV texel_floor(floatV x, uint size)
 {
     const float s = (float)size;
-    float f = floor(x * s);
-    if (fma(x, s, -f) < 0.0f) f -= 1.0f;
-    return min((uint)f, size - 1);
+    floatV f = floor(x * s);
+    f = select(f, f - 1.0f, fma(x, (floatV)(s), -f) < 0.0f);
+    return min(convert_uintV(f), (uintV)(size - 1));
 }
 
 #endif

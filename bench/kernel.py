@@ -1,0 +1,204 @@
+"""`mlvq bench kernel`: decode rate against the NumPy reference and the machine's limits.
+
+For each preset and batch size it measures, in one run:
+- the kernel's rate (device time from OpenCL profiling) and the end-to-end `evaluate` rate
+  (host copies included);
+- the float32 NumPy reference on the same material (the speed baseline);
+- limits of this machine for the same work: `tree_gather`, the decode's 55 dependent random
+  reads per row into a table of the codebooks' size with no arithmetic (memory-bound limit);
+  `stream`, the decode's 36 bytes of input/output per row; and the decode itself on a material
+  small enough to stay in L1 (compute-bound limit).
+It prints a table and writes JSON (`--json`); `--previous OLD.json` adds a column comparing with
+an earlier run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import time
+from importlib import resources
+from pathlib import Path
+
+import numpy as np
+
+from mlvq.kernels import PRESETS, ReferenceEvaluator
+from mlvq.kernels.opencl import CL_DIR, Device, OpenCLEvaluator
+from mlvq.materialset import Grid
+from mlvq.testing import random_coords, random_material_set, sizes_for_bytes
+
+BONN_GRID = Grid(n_phi=24, n_theta=7, n_alpha=13, n_beta=13, beta_spacing="angle")
+DEFAULT_BATCHES = (10_000, 100_000, 1_000_000, 4_000_000)
+REFERENCE_ROWS = 100_000  # the reference's rate is flat past its chunk size
+
+
+def _best_seconds(fn, repeats: int) -> float:
+    fn()  # warm-up: builds programs, grows buffers, faults pages in
+    best = np.inf
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        best = min(best, time.perf_counter() - t0)
+    return best
+
+
+class Limits:
+    """The limit kernels of bench/cl/limits.cl on one device."""
+
+    def __init__(self, device: Device, table_bytes: int, rows_per_item: int):
+        cl = device.cl
+        self.device = device
+        self.rows_per_item = rows_per_item
+        source = (resources.files("mlvq.bench") / "cl" / "limits.cl").read_text()
+        program = cl.Program(device.context, source).build(
+            options=["-I", str(CL_DIR), f"-DVW={rows_per_item}"])
+        self.tree = cl.Kernel(program, "tree_gather")
+        self.stream = cl.Kernel(program, "stream")
+        words = 1 << max(10, int(np.ceil(np.log2(max(table_bytes, 4096) / 4))))
+        table = np.random.default_rng(0).integers(0, 1 << 32, words, dtype=np.uint32)
+        self.table = device.buffer(table, "limit table")
+        self.mask = np.uint32(words - 1)
+        self.table_bytes = table.nbytes
+
+    def rate(self, kernel: str, rows: int, repeats: int) -> float:
+        cl, q = self.device.cl, self.device.queue
+        mf = cl.mem_flags
+        out = cl.Buffer(self.device.context, mf.WRITE_ONLY, rows * 12)
+        items = rows
+        if kernel == "tree":
+            self.tree.set_args(self.table, self.mask, np.uint32(rows), out)
+            kern = self.tree
+            items = -(-rows // self.rows_per_item)
+        else:
+            coords = cl.Buffer(self.device.context, mf.READ_ONLY | mf.COPY_HOST_PTR,
+                               hostbuf=random_coords(rows, seed=1))
+            self.stream.set_args(coords, np.uint32(rows), out)
+            kern = self.stream
+
+        def launch():
+            cl.enqueue_nd_range_kernel(q, kern, (items,), None).wait()
+
+        seconds = _best_seconds(launch, repeats)
+        out.release()
+        return rows / seconds
+
+
+def run(batches=DEFAULT_BATCHES, presets=tuple(PRESETS), codebook_mb: float = 12.0,
+        repeats: int = 3, device_spec=None, previous: dict | None = None) -> dict:
+    device = Device(device_spec, profiling=True)
+    grid = BONN_GRID
+    mset = random_material_set(1, grid=grid, sizes=sizes_for_bytes(int(codebook_mb * 2**20), grid),
+                               materials={"bench": (256, 256)})
+    tiny = random_material_set(2, grid=grid, sizes={k: 4 for k in ("N4", "N3", "NM", "N2", "N1",
+                                                                     "NI2", "NI1", "NC")},
+                               materials={"bench": (4, 4)})
+    kernel = OpenCLEvaluator(mset, device)
+    compute = OpenCLEvaluator(tiny, device)
+    reference = ReferenceEvaluator(mset, np.float32)
+    limits = Limits(device, kernel.resident_bytes, kernel.rows_per_item)
+
+    top = max(batches)
+    coords = random_coords(top, seed=3)
+    ref_coords = coords[:REFERENCE_ROWS]
+    limit_rows = min(top, 2_000_000)
+    tree_rate = limits.rate("tree", limit_rows, repeats)
+    stream_rate = limits.rate("stream", limit_rows, repeats)
+    prev_rows = {(r["preset"], r["batch"]): r for r in (previous or {}).get("rows", [])}
+
+    rows = []
+    for name in presets:
+        preset = PRESETS[name]
+        ref_rate = REFERENCE_ROWS / _best_seconds(
+            lambda: reference.evaluate("bench", ref_coords, name), 1)
+        compute_rate = limit_rows / _best_seconds(
+            lambda: compute.evaluate("bench", coords[:limit_rows], name), repeats)
+        for batch in batches:
+            batch_coords = coords[:batch]
+            kernel_seconds = []
+
+            def decode():
+                kernel.evaluate("bench", batch_coords, name)
+                kernel_seconds.append(kernel.last_dispatch["kernel_seconds"])
+
+            e2e = _best_seconds(decode, repeats)
+            k_rate = batch / min(kernel_seconds)
+            row = {"preset": name, "batch": batch, "kernel_Mps": k_rate / 1e6,
+                   "end_to_end_Mps": batch / e2e / 1e6, "numpy_f32_Mps": ref_rate / 1e6,
+                   "speedup_vs_numpy": k_rate / ref_rate,
+                   "compute_limit_Mps": compute_rate / 1e6,
+                   "of_memory_limit": k_rate / tree_rate if preset == PRESETS["standard"] else None,
+                   "reads": preset.reads()}
+            old = prev_rows.get((name, batch))
+            row["vs_previous"] = k_rate / 1e6 / old["kernel_Mps"] if old else None
+            rows.append(row)
+
+    result = {
+        "benchmark": "kernel", "device": device.name, "host": platform.node(),
+        "cpu": platform.processor() or platform.machine(),
+        "material": {"codebook_bytes": mset.nbytes, "device_bytes": kernel.resident_bytes,
+                     "grid": grid.to_json(), "texels": [256, 256]},
+        "limits": {"tree_gather_Mps": tree_rate / 1e6, "stream_Mps": stream_rate / 1e6,
+                   "stream_GBps": stream_rate * 36 / 1e9, "table_bytes": limits.table_bytes},
+        "rows": rows,
+    }
+    kernel.release()
+    compute.release()
+    return result
+
+
+def print_table(result: dict) -> None:
+    m, lim = result["material"], result["limits"]
+    print(f"device: {result['device']}")
+    print(f"material: {m['codebook_bytes'] / 2**20:.1f} MiB of codebooks "
+          f"({m['device_bytes'] / 2**20:.1f} MiB in the device layout), 256 x 256 texels")
+    print(f"limits: tree-gather (55 dependent random reads/row over {lim['table_bytes'] >> 20} MiB) "
+          f"{lim['tree_gather_Mps']:.1f} M rows/s; stream (36 B/row) {lim['stream_Mps']:.0f} M rows/s "
+          f"= {lim['stream_GBps']:.1f} GB/s")
+    head = (f"{'preset':9s} {'batch':>9s} {'kernel M/s':>10s} {'e2e M/s':>8s} {'numpy M/s':>9s} "
+            f"{'x numpy':>8s} {'compute M/s':>11s} {'of mem':>7s} {'vs prev':>7s}")
+    print(head)
+    print("-" * len(head))
+    for r in result["rows"]:
+        mem = f"{r['of_memory_limit']:.0%}" if r["of_memory_limit"] is not None else "-"
+        prev = f"{r['vs_previous']:.2f}x" if r["vs_previous"] else "-"
+        print(f"{r['preset']:9s} {r['batch']:>9,d} {r['kernel_Mps']:>10.2f} {r['end_to_end_Mps']:>8.2f} "
+              f"{r['numpy_f32_Mps']:>9.3f} {r['speedup_vs_numpy']:>8.1f} {r['compute_limit_Mps']:>11.2f} "
+              f"{mem:>7s} {prev:>7s}")
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--batches", type=lambda s: [int(float(x)) for x in s.split(",")],
+                   default=list(DEFAULT_BATCHES), help="comma-separated batch sizes (1e4,1e6,...)")
+    p.add_argument("--presets", type=lambda s: s.split(","), default=list(PRESETS))
+    p.add_argument("--codebook-mb", type=float, default=12.0,
+                   help="size of the benchmark material's codebooks (default 12 MiB)")
+    p.add_argument("--repeats", type=int, default=3)
+    p.add_argument("--device", default=None, help="OpenCL device index or name substring")
+    p.add_argument("--previous", type=Path, default=None, help="an earlier JSON result to compare")
+    p.add_argument("--json", type=Path, default=Path("results/bench_kernel.json"))
+
+
+def main(args: argparse.Namespace) -> int:
+    for preset in args.presets:
+        if preset not in PRESETS:
+            raise ValueError(f"unknown preset {preset!r} (one of: {', '.join(PRESETS)})")
+    previous = json.loads(args.previous.read_text()) if args.previous else None
+    result = run(args.batches, args.presets, args.codebook_mb, args.repeats, args.device, previous)
+    print_table(result)
+    args.json.parent.mkdir(parents=True, exist_ok=True)
+    args.json.write_text(json.dumps(result, indent=1))
+    print(f"wrote {args.json}")
+    return 0
+
+
+def register_bench(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("kernel", help="decode rate vs the NumPy reference and machine limits")
+    add_arguments(p)
+    p.set_defaults(func=main)
+
+
+if __name__ == "__main__":
+    parser = argparse.ArgumentParser(prog="python -m mlvq.bench.kernel", description=__doc__)
+    add_arguments(parser)
+    raise SystemExit(main(parser.parse_args()))
