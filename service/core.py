@@ -322,6 +322,9 @@ class Core:
         self.worker.start()
         for lset in list(self._sets.values()):
             self.worker.make_resident(lset)
+        self.worker.control(self._became_ready)  # after the uploads and kernel builds
+
+    def _became_ready(self) -> None:
         self.ready = True
         logger.info("serving %d materials from %d sets on backend %s", len(self._by_material),
                     len(self._sets), self.config.backend)

@@ -67,7 +67,7 @@ class ServerThread:
     def __enter__(self) -> "ServerThread":
         self.thread.start()
         deadline = time.monotonic() + 60
-        while not self.server.started:
+        while not (self.server.started and self.core.ready):
             if not self.thread.is_alive() or time.monotonic() > deadline:
                 raise RuntimeError("the service did not start (see the log)")
             time.sleep(0.01)

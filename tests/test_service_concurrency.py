@@ -172,6 +172,12 @@ def test_full_queue_answers_503_with_retry_after(sets):
 
 # -- the core without HTTP ------------------------------------------------------------------------
 
+async def start(core: Core) -> None:
+    core.start()
+    while not core.ready:  # uploads and kernel builds run on the device thread
+        await asyncio.sleep(0.01)
+
+
 def test_lru_eviction_under_the_memory_budget(sets):
     (path_a, set_a), (path_b, set_b) = sets
     budget = int(1.5 * max(set_a.nbytes, set_b.nbytes))
@@ -180,7 +186,7 @@ def test_lru_eviction_under_the_memory_budget(sets):
     ref = Reference(set_a, set_b)
 
     async def run():
-        core.start()
+        await start(core)
         try:
             for material in ("first", "third", "second", "third"):
                 x = random_coords(100, seed=len(material))
@@ -211,7 +217,7 @@ def test_a_failing_request_does_not_fail_its_batch(sets):
             return self.inner.evaluate(material, coords, quality, layout)
 
     async def run():
-        core.start()
+        await start(core)
         try:
             await core.evaluate("first", Query(random_coords(1)))  # resident now
             lset = core.lookup("first")[1]
@@ -235,7 +241,7 @@ def test_queue_full_in_the_core(sets):
     core = Core(ServiceConfig(materials=[str(path_a)], backend="numpy", max_queue=1))
 
     async def run():
-        core.start()
+        await start(core)
         release = block_worker(core)
         try:
             first = asyncio.ensure_future(core.evaluate("first", Query(random_coords(3))))

@@ -1,0 +1,258 @@
+"""`mlvq bench service`: end-to-end rows/s and latency percentiles of `mlvq serve` over loopback,
+for batch sizes 1e3..2e6 and 1..32 concurrent clients, beside the raw kernel rate measured in
+the same run (in this process, before the server starts, so the two never share the CPU).
+
+    python -m mlvq.bench.service [--backend opencl] [--batches 1000,1e4,...] [--clients 1,4,32]
+                                 [--seconds 2] [--json PATH]
+"""
+
+from __future__ import annotations
+
+import argparse
+import http.client
+import json
+import os
+import signal
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+from mlvq.kernels import make_evaluator
+from mlvq.materialset import MaterialSet
+from mlvq.testing import random_coords, random_material_set, sizes_for_bytes
+
+DEFAULT_BATCHES = "1000,10000,100000,1000000,2000000"
+DEFAULT_CLIENTS = "1,4,32"
+MAX_ROWS_IN_FLIGHT = 16_000_000  # skip cells beyond this (memory and minutes on 2 cores)
+
+
+def _ints(text: str) -> list[int]:
+    return [int(float(v)) for v in text.split(",") if v]
+
+
+def bench_material(path: str | None, folder: Path) -> tuple[Path, str]:
+    """The material to serve: --material, else the packaged default, else a random set."""
+    if path:
+        mset = MaterialSet.read(path)
+        return Path(path), next(iter(mset.materials))
+    from mlvq.service.core import default_material_path
+    try:
+        default = default_material_path()
+        return default, next(iter(MaterialSet.read(default).materials))
+    except FileNotFoundError:
+        from mlvq.materialset import Grid
+        grid = Grid(n_phi=24, n_theta=7, n_alpha=13, n_beta=13)
+        mset = random_material_set(0, grid=grid, sizes=sizes_for_bytes(2 << 20, grid),
+                                   materials={"bench": (256, 256)})
+        out = folder / "bench.mlvq"
+        mset.write(out)
+        return out, "bench"
+
+
+def kernel_rate(path: Path, material: str, backend: str, device: str | None,
+                rows: int = 2_000_000, repeats: int = 5) -> dict:
+    """The evaluator alone: best and median rows/s of `repeats` dispatches of `rows` rows."""
+    mset = MaterialSet.read(path)
+    options = {"dtype": np.float32} if backend == "numpy" else {"device": device}
+    ev = make_evaluator(mset, backend, **options)
+    x = random_coords(rows, seed=1)
+    ev.evaluate(material, x[:1000])
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        ev.evaluate(material, x)
+        times.append(time.perf_counter() - t0)
+    if hasattr(ev, "release"):
+        ev.release()
+    return {"rows": rows, "best_rows_per_s": rows / min(times),
+            "median_rows_per_s": rows / float(np.median(times))}
+
+
+class Server:
+    """`mlvq serve` in its own process on a free loopback port."""
+
+    def __init__(self, material: Path, backend: str, device: str | None, extra: list[str]):
+        import socket
+        with socket.socket() as s:
+            s.bind(("127.0.0.1", 0))
+            self.port = s.getsockname()[1]
+        cmd = [sys.executable, "-m", "mlvq", "serve", "--material", str(material), "--port",
+               str(self.port), "--grpc-port", "-1", "--backend", backend, *extra]
+        if device is not None:
+            cmd += ["--device", device]
+        self.proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+        deadline = time.monotonic() + 120
+        while True:
+            if self.proc.poll() is not None:
+                raise RuntimeError("mlvq serve exited: " + self.proc.stderr.read().decode()[-2000:])
+            try:
+                conn = http.client.HTTPConnection("127.0.0.1", self.port, timeout=2)
+                conn.request("GET", "/v2/health/ready")
+                if conn.getresponse().status == 200:
+                    break
+            except OSError:
+                pass
+            if time.monotonic() > deadline:
+                raise RuntimeError("mlvq serve did not become ready")
+            time.sleep(0.1)
+
+    def stop(self) -> None:
+        self.proc.send_signal(signal.SIGINT)
+        try:
+            self.proc.wait(20)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+
+
+def run_cell(port: int, material: str, rows: int, clients: int, seconds: float) -> dict:
+    """`clients` threads, each on its own keep-alive connection, sending `rows`-row requests
+    back to back until `seconds` have passed (at least one request each)."""
+    body = random_coords(rows, seed=rows).tobytes()
+    path = f"/evaluate?material={material}"
+    latencies: list[list[float]] = [[] for _ in range(clients)]
+    errors: list[str] = []
+    start_gate = threading.Barrier(clients + 1)
+    deadline = [0.0]
+
+    def client(k: int) -> None:
+        conn = http.client.HTTPConnection("127.0.0.1", port, timeout=600)
+
+        def one() -> bool:
+            conn.request("POST", path, body=body,
+                         headers={"Content-Type": "application/octet-stream"})
+            response = conn.getresponse()
+            data = response.read()
+            if response.status != 200 or len(data) != rows * 12:
+                errors.append(f"HTTP {response.status}: {data[:200]!r}")
+                return False
+            return True
+        warm = one()  # connection set up and buffers sized before the clock starts
+        start_gate.wait()
+        while warm and (not latencies[k] or time.perf_counter() < deadline[0]):
+            t0 = time.perf_counter()
+            if not one():
+                return
+            latencies[k].append(time.perf_counter() - t0)
+        conn.close()
+
+    threads = [threading.Thread(target=client, args=(k,)) for k in range(clients)]
+    for t in threads:
+        t.start()
+    start_gate.wait()
+    t0 = time.perf_counter()
+    deadline[0] = t0 + seconds
+    for t in threads:
+        t.join()
+    wall = time.perf_counter() - t0
+    flat = np.array([x for lat in latencies for x in lat])
+    if errors:
+        return {"rows": rows, "clients": clients, "error": errors[0]}
+    return {"rows": rows, "clients": clients, "requests": int(flat.size),
+            "rows_per_s": flat.size * rows / wall,
+            "p50_ms": 1e3 * float(np.percentile(flat, 50)),
+            "p90_ms": 1e3 * float(np.percentile(flat, 90)),
+            "p99_ms": 1e3 * float(np.percentile(flat, 99))}
+
+
+def run_pipelined(port: int, material: str, rows: int, chunk_rows: int, concurrency: int,
+                  repeats: int = 3) -> dict:
+    """One big array through the Python client (split into pipelined chunk requests)."""
+    from mlvq.clients import Client
+    x = random_coords(rows, seed=rows)
+    times = []
+    with Client(f"http://127.0.0.1:{port}", chunk_rows=chunk_rows,
+                concurrency=concurrency) as client:
+        client.evaluate(material, x[:1000])
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            client.evaluate(material, x)
+            times.append(time.perf_counter() - t0)
+    return {"rows": rows, "chunk_rows": chunk_rows, "concurrency": concurrency,
+            "rows_per_s": rows / float(np.median(times)),
+            "p50_ms": 1e3 * float(np.median(times))}
+
+
+def run(args: argparse.Namespace) -> int:
+    batches, client_counts = _ints(args.batches), _ints(args.clients)
+    with tempfile.TemporaryDirectory() as tmp:
+        material_path, material = bench_material(args.material, Path(tmp))
+        material = args.material_name or material
+        print(f"material {material} from {material_path}; backend {args.backend}", flush=True)
+        kernel = kernel_rate(material_path, material, args.backend, args.device)
+        print(f"kernel alone: {kernel['median_rows_per_s'] / 1e6:.2f} M rows/s median, "
+              f"{kernel['best_rows_per_s'] / 1e6:.2f} best ({kernel['rows']} rows a dispatch)",
+              flush=True)
+        server = Server(material_path, args.backend, args.device, args.serve_arg or [])
+        cells = []
+        try:
+            print(f"{'rows':>9} {'clients':>7} {'requests':>8} {'M rows/s':>9} {'of kernel':>9} "
+                  f"{'p50 ms':>9} {'p90 ms':>9} {'p99 ms':>9}", flush=True)
+            for rows in batches:
+                for clients in client_counts:
+                    if rows * clients > MAX_ROWS_IN_FLIGHT:
+                        continue
+                    cell = run_cell(server.port, material, rows, clients, args.seconds)
+                    cells.append(cell)
+                    if "error" in cell:
+                        print(f"{rows:>9} {clients:>7} error: {cell['error']}", flush=True)
+                        continue
+                    cell["of_kernel"] = cell["rows_per_s"] / kernel["median_rows_per_s"]
+                    print(f"{rows:>9} {clients:>7} {cell['requests']:>8} "
+                          f"{cell['rows_per_s'] / 1e6:>9.2f} {100 * cell['of_kernel']:>8.0f}% "
+                          f"{cell['p50_ms']:>9.2f} {cell['p90_ms']:>9.2f} {cell['p99_ms']:>9.2f}",
+                          flush=True)
+            pipelined = run_pipelined(server.port, material, max(batches), args.chunk_rows, 4)
+            pipelined["of_kernel"] = pipelined["rows_per_s"] / kernel["median_rows_per_s"]
+            print(f"Client.evaluate of {pipelined['rows']} rows in {args.chunk_rows}-row chunks, "
+                  f"4 in flight: {pipelined['rows_per_s'] / 1e6:.2f} M rows/s "
+                  f"({100 * pipelined['of_kernel']:.0f}% of kernel), {pipelined['p50_ms']:.1f} ms",
+                  flush=True)
+        finally:
+            server.stop()
+    if args.json:
+        Path(args.json).write_text(json.dumps({
+            "backend": args.backend, "material": material, "cpu_count": os.cpu_count(),
+            "kernel": kernel, "cells": cells, "pipelined_client": pipelined}, indent=1))
+        print(f"wrote {args.json}")
+    return 0
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--material", help=".mlvq file (default: the packaged default, else a "
+                                           "random 8 MB set)")
+    parser.add_argument("--material-name", help="material of the file to evaluate (default: first)")
+    parser.add_argument("--backend", choices=["opencl", "numpy"], default="opencl")
+    parser.add_argument("--device", help="OpenCL device index or name substring")
+    parser.add_argument("--batches", default=DEFAULT_BATCHES, help="rows per request, comma-separated")
+    parser.add_argument("--clients", default=DEFAULT_CLIENTS,
+                        help="concurrent clients, comma-separated")
+    parser.add_argument("--seconds", type=float, default=2.0, help="duration of each cell")
+    parser.add_argument("--chunk-rows", type=int, default=1 << 18,
+                        help="chunk size of the pipelined-client run")
+    parser.add_argument("--serve-arg", action="append",
+                        help="extra argument for mlvq serve (repeat), e.g. --serve-arg=--batch-wait-ms=0")
+    parser.add_argument("--json", help="write the results as JSON here")
+
+
+def register_bench(bench_subparsers: argparse._SubParsersAction) -> None:
+    parser = bench_subparsers.add_parser("service", help="end-to-end service throughput and latency",
+                                         description=__doc__,
+                                         formatter_class=argparse.RawDescriptionHelpFormatter)
+    add_arguments(parser)
+    parser.set_defaults(func=run)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m mlvq.bench.service", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    add_arguments(parser)
+    return run(parser.parse_args(argv))
+
+
+if __name__ == "__main__":
+    sys.exit(main())
