@@ -117,7 +117,6 @@ def run_cell(port: int, material: str, rows: int, clients: int, seconds: float) 
     latencies: list[list[float]] = [[] for _ in range(clients)]
     errors: list[str] = []
     start_gate = threading.Barrier(clients + 1)
-    deadline = [0.0]
 
     def client(k: int) -> None:
         conn = http.client.HTTPConnection("127.0.0.1", port, timeout=600)
@@ -133,7 +132,8 @@ def run_cell(port: int, material: str, rows: int, clients: int, seconds: float) 
             return True
         warm = one()  # connection set up and buffers sized before the clock starts
         start_gate.wait()
-        while warm and (not latencies[k] or time.perf_counter() < deadline[0]):
+        end = time.perf_counter() + seconds
+        while warm and (not latencies[k] or time.perf_counter() < end):
             t0 = time.perf_counter()
             if not one():
                 return
@@ -145,7 +145,6 @@ def run_cell(port: int, material: str, rows: int, clients: int, seconds: float) 
         t.start()
     start_gate.wait()
     t0 = time.perf_counter()
-    deadline[0] = t0 + seconds
     for t in threads:
         t.join()
     wall = time.perf_counter() - t0
