@@ -213,6 +213,10 @@ def run(args: argparse.Namespace) -> int:
                   flush=True)
         finally:
             server.stop()
+        # this machine's rate drifts; a second kernel measurement brackets the run
+        kernel["after"] = kernel_rate(material_path, material, args.backend, args.device)
+        print(f"kernel alone after the run: {kernel['after']['median_rows_per_s'] / 1e6:.2f} "
+              "M rows/s median", flush=True)
     if args.json:
         Path(args.json).write_text(json.dumps({
             "backend": args.backend, "material": material, "cpu_count": os.cpu_count(),
