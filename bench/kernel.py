@@ -55,10 +55,10 @@ class Limits:
             options=["-I", str(CL_DIR), f"-DVW={rows_per_item}"])
         self.tree = cl.Kernel(program, "tree_gather")
         self.stream = cl.Kernel(program, "stream")
-        words = 1 << max(10, int(np.ceil(np.log2(max(table_bytes, 4096) / 4))))
+        words = max(table_bytes // 4, 1024)
         table = np.random.default_rng(0).integers(0, 1 << 32, words, dtype=np.uint32)
         self.table = device.buffer(table, "limit table")
-        self.mask = np.uint32(words - 1)
+        self.last = np.uint32(words - 1)  # the last word is only ever a neighbour
         self.table_bytes = table.nbytes
 
     def rate(self, kernel: str, rows: int, repeats: int) -> float:
@@ -67,7 +67,7 @@ class Limits:
         out = cl.Buffer(self.device.context, mf.WRITE_ONLY, rows * 12)
         items = rows
         if kernel == "tree":
-            self.tree.set_args(self.table, self.mask, np.uint32(rows), out)
+            self.tree.set_args(self.table, self.last, np.uint32(rows), out)
             kern = self.tree
             items = -(-rows // self.rows_per_item)
         else:

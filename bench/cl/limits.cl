@@ -3,8 +3,9 @@
  *
  * tree_gather: per row the same tree of dependent reads as a `standard` decode in the device
  * layout (1 P6 -> 2 P4 -> 4 P3 -> 8 P2 + 8 I2 -> 16 P1 + 16 I1C: 55 reads over 5 dependent
- * levels, sample pairs adjacent as in a codebook row) into a random table of the codebooks'
- * size, with no arithmetic but address hashing: what memory allows the decode.
+ * levels, sample pairs adjacent as in a codebook row, each level's reads issued together as the
+ * decode issues them) into a random table of the codebooks' size, with no arithmetic but address
+ * hashing: what memory allows the decode.
  *
  * stream: read 6 floats and write 3 per row, the decode's own input/output traffic.
  */
@@ -16,27 +17,28 @@ inline uintV hash_u32(uintV x)
     return x;
 }
 
-__kernel void tree_gather(__global const uint *restrict table, const uint mask,
+/* a random word r to a place in [0, last) and its neighbour k after it */
+#define AT(r, k) (mul_hi((r), last) + (k))
+
+__kernel void tree_gather(__global const uint *restrict table, const uint last,
                           const uint n_rows, __global float *restrict out)
 {
     const uint first = get_global_id(0) * VW;
     if (first >= n_rows) return;
     const uintV row = first + LANE_IDS;
     const intV m = row < n_rows;
-    const uintV e6 = gather_u(table, hash_u32(row) & mask, m);
-    uintV acc = 0u;
-    for (uint p = 0; p < 2; ++p) {
-        const uintV e4 = gather_u(table, (e6 + p) & mask, m);
-        for (uint q = 0; q < 2; ++q) {
-            const uintV e3 = gather_u(table, (e4 + q) & mask, m);
-            for (uint a = 0; a < 2; ++a) {
-                const uintV l = gather_u(table, (e3 + a) & mask, m);
-                const uintV ch = gather_u(table, ((e3 ^ 0x5bd1e995U) + a) & mask, m);
-                for (uint b = 0; b < 2; ++b)
-                    acc += gather_u(table, (l + b) & mask, m) + gather_u(table, (ch + b) & mask, m);
-            }
-        }
+    /* breadth first, as the decode: each level's reads are issued together */
+    const uintV e6 = gather_u(table, AT(hash_u32(row), 0), m);
+    uintV e4[2], e3[4], l[8], ch[8];
+    for (uint p = 0; p < 2; ++p) e4[p] = gather_u(table, AT(e6, p), m);
+    for (uint k = 0; k < 4; ++k) e3[k] = gather_u(table, AT(e4[k >> 1], k & 1), m);
+    for (uint k = 0; k < 8; ++k) {
+        l[k] = gather_u(table, AT(e3[k >> 1], k & 1), m);
+        ch[k] = gather_u(table, AT(e3[k >> 1] ^ 0x5bd1e995U, k & 1), m);
     }
+    uintV acc = 0u;
+    for (uint k = 0; k < 16; ++k)
+        acc += gather_u(table, AT(l[k >> 1], k & 1), m) + gather_u(table, AT(ch[k >> 1], k & 1), m);
     const floatV v = convert_floatV(acc);
 #if VW == 1
     out[first] = v;

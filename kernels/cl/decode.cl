@@ -19,6 +19,8 @@
 
 #define VIEW_TAPS (NEAREST_VIEW ? 1 : 2)
 #define LIGHT_TAPS (NEAREST_LIGHT ? 1 : 2)
+#define TEXELS (BILINEAR_TEXEL ? 4 : 1)
+#define ENTRIES (TEXELS * VIEW_TAPS * VIEW_TAPS)  /* m entries per row */
 
 inline floatV tap_weight(taps_t t, int k) { return k == 0 ? 1.0f - t.w : t.w; }
 inline uintV tap_index(taps_t t, int k) { return k == 0 ? t.i0 : t.i1; }
@@ -46,35 +48,6 @@ inline rgbV to_rgb(floatV y, floatV c1, floatV c2)
     o.g = fmax(o.g, 0.0f);
     o.b = fmax(o.b, 0.0f);
     return o;
-}
-
-/* One m entry per lane: luminance over P2/P1, chrominance over I2/I1/C, to clamped linear RGB. */
-inline rgbV decode_entry(uintV p2_row, uintV i2_row, intV m, taps_t ta, taps_t tb,
-                         __global const uint2 *restrict p2, __global const float *restrict p1,
-                         __global const uint *restrict i2, __global const float2 *restrict i1c)
-{
-    floatV y = 0.0f, c1 = 0.0f, c2 = 0.0f;
-    for (int a = 0; a < LIGHT_TAPS; ++a) {
-        const floatV wa = tap_weight(ta, a);
-        const uintV ia = tap_index(ta, a);
-        uintV p1_row, s2_bits;
-        gather_u2(p2, p2_row + ia, m, &p1_row, &s2_bits);
-        const uintV i1_row = gather_u(i2, i2_row + ia, m);
-        floatV ya = 0.0f, c1a = 0.0f, c2a = 0.0f;
-        for (int b = 0; b < LIGHT_TAPS; ++b) {
-            const floatV wb = tap_weight(tb, b);
-            const uintV ib = tap_index(tb, b);
-            floatV cb, cr;
-            ya += wb * gather_f(p1, p1_row + ib, m);
-            gather_f2(i1c, i1_row + ib, m, &cb, &cr);
-            c1a += wb * cb;
-            c2a += wb * cr;
-        }
-        y += wa * as_floatV(s2_bits) * ya;
-        c1 += wa * c1a;
-        c2 += wa * c2a;
-    }
-    return to_rgb(y, c1, c2);
 }
 
 /* Column k of the VW rows starting at `first`; rows past the end read as NaN (invalid). */
@@ -140,32 +113,69 @@ __kernel void mlvq_decode(__global const float *restrict coords, __global float 
         /* s0, t0 >= -1, so adding the size before the modulo keeps them non-negative */
         const uintV i0 = convert_uintV(convert_intV(s0) + (int)width) % width, i1 = (i0 + 1) % width;
         const uintV j0 = convert_uintV(convert_intV(t0) + (int)height) % height, j1 = (j0 + 1) % height;
-        const uintV texel[4] = {j0 * width + i0, j0 * width + i1, j1 * width + i0, j1 * width + i1};
-        const floatV texel_w[4] = {(1.0f - ws) * (1.0f - wt), ws * (1.0f - wt), (1.0f - ws) * wt, ws * wt};
-        for (int k = 0; k < 4; ++k) {
+        const uintV texel[TEXELS] = {j0 * width + i0, j0 * width + i1, j1 * width + i0, j1 * width + i1};
+        const floatV texel_w[TEXELS] = {(1.0f - ws) * (1.0f - wt), ws * (1.0f - wt), (1.0f - ws) * wt, ws * wt};
 #else
-        const uintV texel[1] = {texel_floor(q.v, height) * width + texel_floor(q.u, width)};
-        const floatV texel_w[1] = {1.0f};
-        {
-            const int k = 0;
+        const uintV texel[TEXELS] = {texel_floor(q.v, height) * width + texel_floor(q.u, width)};
+        const floatV texel_w[TEXELS] = {1.0f};
 #endif
-            uintV p4_row, s6_bits;
-            gather_u2(p6, p6_offset + texel[k], m, &p4_row, &s6_bits);
-            const floatV w6 = texel_w[k] * as_floatV(s6_bits);
+        /* Breadth first: every read of a level is issued before the next level needs them, so
+         * the reads of a level (and of the VW rows) are independent and overlap in memory. */
+        uintV bits;
+        uintV p4_row[TEXELS];
+        floatV w6[TEXELS];
+        for (int k = 0; k < TEXELS; ++k) {
+            gather_u2(p6, p6_offset + texel[k], m, &p4_row[k], &bits);
+            w6[k] = texel_w[k] * as_floatV(bits);
+        }
+        uintV p3_row[TEXELS * VIEW_TAPS];
+        floatV w4[TEXELS * VIEW_TAPS];
+        for (int k = 0; k < TEXELS; ++k)
             for (int p = 0; p < VIEW_TAPS; ++p) {
-                uintV p3_row, s4_bits;
-                gather_u2(p4, p4_row + tap_index(tp, p), m, &p3_row, &s4_bits);
-                const floatV w4 = w6 * tap_weight(tp, p) * as_floatV(s4_bits);
-                for (int r = 0; r < VIEW_TAPS; ++r) {
-                    uintV p2_row, i2_row, s3_bits;
-                    gather_u4(p3, p3_row + tap_index(tq, r), m, &p2_row, &i2_row, &s3_bits);
-                    const floatV w3 = w4 * tap_weight(tq, r) * as_floatV(s3_bits);
-                    const rgbV c = decode_entry(p2_row, i2_row, m, ta, tb, p2, p1, i2, i1c);
-                    sum.r += w3 * c.r;
-                    sum.g += w3 * c.g;
-                    sum.b += w3 * c.b;
-                }
+                const int j = k * VIEW_TAPS + p;
+                gather_u2(p4, p4_row[k] + tap_index(tp, p), m, &p3_row[j], &bits);
+                w4[j] = w6[k] * tap_weight(tp, p) * as_floatV(bits);
             }
+        uintV p2_row[ENTRIES], i2_row[ENTRIES];
+        floatV w3[ENTRIES];
+        for (int j = 0; j < TEXELS * VIEW_TAPS; ++j)
+            for (int r = 0; r < VIEW_TAPS; ++r) {
+                const int e = j * VIEW_TAPS + r;
+                gather_u4(p3, p3_row[j] + tap_index(tq, r), m, &p2_row[e], &i2_row[e], &bits);
+                w3[e] = w4[j] * tap_weight(tq, r) * as_floatV(bits);
+            }
+        uintV p1_row[ENTRIES * LIGHT_TAPS], i1_row[ENTRIES * LIGHT_TAPS];
+        floatV s2[ENTRIES * LIGHT_TAPS];
+        for (int e = 0; e < ENTRIES; ++e)
+            for (int a = 0; a < LIGHT_TAPS; ++a) {
+                const int j = e * LIGHT_TAPS + a;
+                const uintV ia = tap_index(ta, a);
+                gather_u2(p2, p2_row[e] + ia, m, &p1_row[j], &bits);
+                s2[j] = as_floatV(bits);
+                i1_row[j] = gather_u(i2, i2_row[e] + ia, m);
+            }
+        /* the last level: luminance from P1, chrominance from C[I1], then colour per m entry */
+        for (int e = 0; e < ENTRIES; ++e) {
+            floatV y = 0.0f, c1 = 0.0f, c2 = 0.0f;
+            for (int a = 0; a < LIGHT_TAPS; ++a) {
+                const int j = e * LIGHT_TAPS + a;
+                const floatV wa = tap_weight(ta, a);
+                floatV ya = 0.0f;
+                for (int b = 0; b < LIGHT_TAPS; ++b) {
+                    const floatV wb = tap_weight(tb, b);
+                    const uintV ib = tap_index(tb, b);
+                    floatV cb, cr;
+                    ya += wb * gather_f(p1, p1_row[j] + ib, m);
+                    gather_f2(i1c, i1_row[j] + ib, m, &cb, &cr);
+                    c1 += wa * wb * cb;
+                    c2 += wa * wb * cr;
+                }
+                y += wa * s2[j] * ya;
+            }
+            const rgbV c = to_rgb(y, c1, c2);
+            sum.r += w3[e] * c.r;
+            sum.g += w3[e] * c.g;
+            sum.b += w3[e] * c.b;
         }
     }
     const floatV nan_or_zero = select((floatV)(0.0f), (floatV)(NAN), q.valid == 0);
