@@ -104,6 +104,10 @@ class Device:
         # reads); GPUs one row per lane.
         is_gpu = bool(self.device.type & cl.device_type.GPU)
         self.rows_per_item = int(os.environ.get("MLVQ_ROWS_PER_ITEM", 1 if is_gpu else 8))
+        # An explicit work-group size on CPUs: left to itself PoCL picks groups of thousands of
+        # work-items for large batches, and its per-group private copies of the vector
+        # kernel's arrays then overflow its worker threads' stacks (a segfault at full quality).
+        self.local_size = None if is_gpu else 64
         self.max_alloc = int(self.device.max_mem_alloc_size)
         self.global_mem = int(self.device.global_mem_size)
         self.allocated_bytes = 0
@@ -244,7 +248,7 @@ class OpenCLEvaluator:
         materials.validate()
         self.materials = materials
         self.device = device if isinstance(device, Device) else Device(device)
-        self.local_size = local_size
+        self.local_size = local_size or self.device.local_size
         self.rows_per_item = rows_per_item or self.device.rows_per_item
         if self.rows_per_item not in ROWS_PER_ITEM:
             raise ValueError(f"rows_per_item must be one of {ROWS_PER_ITEM}")

@@ -177,3 +177,16 @@ def test_programs_are_built_once_per_specialization(device):
     assert len(device._programs) == count  # materials share the set's program
     kernel.evaluate("first", coords, "full")
     assert len(device._programs) == count + 1
+
+
+@pytest.mark.parametrize("rows_per_item", [1, 4, 8, 16])
+def test_every_vector_width_on_large_full_quality_batches(device, rows_per_item):
+    # Regression: left to choose its own work-group size, PoCL overflowed its worker stacks on
+    # full-quality batches of ~20000 rows and more at 8 or 16 rows per work-item (a segfault).
+    mset = random_material_set(13, materials={"m": (32, 32)})
+    kernel = OpenCLEvaluator(mset, device, rows_per_item=rows_per_item)
+    coords = random_coords(50_001, seed=rows_per_item, below_horizon=0.05)
+    assert_matches_reference(kernel.evaluate("m", coords, "full"),
+                             ReferenceEvaluator(mset).evaluate("m", coords, "full"),
+                             f"vw{rows_per_item}/full")
+    kernel.release()
