@@ -5,7 +5,8 @@ from __future__ import annotations
 import argparse
 import importlib
 
-BENCH_MODULES = ("mlvq.bench.kernel", "mlvq.bench.service", "mlvq.bench.rate_distortion")
+BENCH_MODULES = ("mlvq.bench.kernel", "mlvq.bench.accuracy", "mlvq.bench.service",
+                 "mlvq.bench.rate_distortion")
 
 
 def register(sub: argparse._SubParsersAction) -> None:

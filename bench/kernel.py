@@ -26,11 +26,14 @@ import numpy as np
 from mlvq.kernels import PRESETS, ReferenceEvaluator
 from mlvq.kernels.opencl import CL_DIR, Device, OpenCLEvaluator
 from mlvq.materialset import Grid
-from mlvq.testing import random_coords, random_material_set, sizes_for_bytes
+from mlvq.testing import frame_coords, random_coords, random_material_set, sizes_for_bytes
 
 BONN_GRID = Grid(n_phi=24, n_theta=7, n_alpha=13, n_beta=13, beta_spacing="angle")
 DEFAULT_BATCHES = (10_000, 100_000, 1_000_000, 4_000_000)
 REFERENCE_ROWS = 100_000  # the reference's rate is flat past its chunk size
+# random: uniform u, v and directions, every codebook read a likely cache miss (worst case);
+# frame: the pixels of a rendered frame in scanline order (what a renderer sends)
+PATTERNS = {"random": random_coords, "frame": frame_coords}
 
 
 def _best_seconds(fn, repeats: int) -> float:
@@ -84,8 +87,9 @@ class Limits:
         return rows / seconds
 
 
-def run(batches=DEFAULT_BATCHES, presets=tuple(PRESETS), codebook_mb: float = 12.0,
-        repeats: int = 3, device_spec=None, previous: dict | None = None) -> dict:
+def run(batches=DEFAULT_BATCHES, presets=tuple(PRESETS), patterns=tuple(PATTERNS),
+        codebook_mb: float = 12.0, repeats: int = 3, device_spec=None,
+        previous: dict | None = None) -> dict:
     device = Device(device_spec, profiling=True)
     grid = BONN_GRID
     mset = random_material_set(1, grid=grid, sizes=sizes_for_bytes(int(codebook_mb * 2**20), grid),
@@ -99,39 +103,41 @@ def run(batches=DEFAULT_BATCHES, presets=tuple(PRESETS), codebook_mb: float = 12
     limits = Limits(device, kernel.resident_bytes, kernel.rows_per_item)
 
     top = max(batches)
-    coords = random_coords(top, seed=3)
-    ref_coords = coords[:REFERENCE_ROWS]
     limit_rows = min(top, 2_000_000)
     tree_rate = limits.rate("tree", limit_rows, repeats)
     stream_rate = limits.rate("stream", limit_rows, repeats)
-    prev_rows = {(r["preset"], r["batch"]): r for r in (previous or {}).get("rows", [])}
+    prev_rows = {(r["pattern"], r["preset"], r["batch"]): r
+                 for r in (previous or {}).get("rows", [])}
 
     rows = []
-    for name in presets:
-        preset = PRESETS[name]
-        ref_rate = REFERENCE_ROWS / _best_seconds(
-            lambda: reference.evaluate("bench", ref_coords, name), 1)
-        compute_rate = limit_rows / _best_seconds(
-            lambda: compute.evaluate("bench", coords[:limit_rows], name), repeats)
-        for batch in batches:
-            batch_coords = coords[:batch]
-            kernel_seconds = []
+    for pattern in patterns:
+        coords = PATTERNS[pattern](top, seed=3)
+        for name in presets:
+            preset = PRESETS[name]
+            ref_coords = coords[:REFERENCE_ROWS]
+            ref_rate = len(ref_coords) / _best_seconds(
+                lambda: reference.evaluate("bench", ref_coords, name), 1)
+            compute_rate = limit_rows / _best_seconds(
+                lambda: compute.evaluate("bench", coords[:limit_rows], name), repeats)
+            for batch in batches:
+                batch_coords = coords[:batch]
+                kernel_seconds = []
 
-            def decode():
-                kernel.evaluate("bench", batch_coords, name)
-                kernel_seconds.append(kernel.last_dispatch["kernel_seconds"])
+                def decode():
+                    kernel.evaluate("bench", batch_coords, name)
+                    kernel_seconds.append(kernel.last_dispatch["kernel_seconds"])
 
-            e2e = _best_seconds(decode, repeats)
-            k_rate = batch / min(kernel_seconds)
-            row = {"preset": name, "batch": batch, "kernel_Mps": k_rate / 1e6,
-                   "end_to_end_Mps": batch / e2e / 1e6, "numpy_f32_Mps": ref_rate / 1e6,
-                   "speedup_vs_numpy": k_rate / ref_rate,
-                   "compute_limit_Mps": compute_rate / 1e6,
-                   "of_memory_limit": k_rate / tree_rate if preset == PRESETS["standard"] else None,
-                   "reads": preset.reads()}
-            old = prev_rows.get((name, batch))
-            row["vs_previous"] = k_rate / 1e6 / old["kernel_Mps"] if old else None
-            rows.append(row)
+                e2e = _best_seconds(decode, repeats)
+                k_rate = batch / min(kernel_seconds)
+                row = {"pattern": pattern, "preset": name, "batch": batch,
+                       "kernel_Mps": k_rate / 1e6, "end_to_end_Mps": batch / e2e / 1e6,
+                       "numpy_f32_Mps": ref_rate / 1e6, "speedup_vs_numpy": k_rate / ref_rate,
+                       "compute_limit_Mps": compute_rate / 1e6,
+                       "of_memory_limit": k_rate / tree_rate if name == "standard" else None,
+                       "reads": preset.reads()}
+                old = prev_rows.get((pattern, name, batch))
+                row["vs_previous"] = k_rate / 1e6 / old["kernel_Mps"] if old else None
+                rows.append(row)
 
     result = {
         "benchmark": "kernel", "device": device.name, "host": platform.node(),
@@ -155,14 +161,14 @@ def print_table(result: dict) -> None:
     print(f"limits: tree-gather (55 dependent random reads/row over {lim['table_bytes'] >> 20} MiB) "
           f"{lim['tree_gather_Mps']:.1f} M rows/s; stream (36 B/row) {lim['stream_Mps']:.0f} M rows/s "
           f"= {lim['stream_GBps']:.1f} GB/s")
-    head = (f"{'preset':9s} {'batch':>9s} {'kernel M/s':>10s} {'e2e M/s':>8s} {'numpy M/s':>9s} "
+    head = (f"{'pattern':7s} {'preset':9s} {'batch':>9s} {'kernel M/s':>10s} {'e2e M/s':>8s} {'numpy M/s':>9s} "
             f"{'x numpy':>8s} {'compute M/s':>11s} {'of mem':>7s} {'vs prev':>7s}")
     print(head)
     print("-" * len(head))
     for r in result["rows"]:
         mem = f"{r['of_memory_limit']:.0%}" if r["of_memory_limit"] is not None else "-"
         prev = f"{r['vs_previous']:.2f}x" if r["vs_previous"] else "-"
-        print(f"{r['preset']:9s} {r['batch']:>9,d} {r['kernel_Mps']:>10.2f} {r['end_to_end_Mps']:>8.2f} "
+        print(f"{r['pattern']:7s} {r['preset']:9s} {r['batch']:>9,d} {r['kernel_Mps']:>10.2f} {r['end_to_end_Mps']:>8.2f} "
               f"{r['numpy_f32_Mps']:>9.3f} {r['speedup_vs_numpy']:>8.1f} {r['compute_limit_Mps']:>11.2f} "
               f"{mem:>7s} {prev:>7s}")
 
@@ -171,6 +177,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--batches", type=lambda s: [int(float(x)) for x in s.split(",")],
                    default=list(DEFAULT_BATCHES), help="comma-separated batch sizes (1e4,1e6,...)")
     p.add_argument("--presets", type=lambda s: s.split(","), default=list(PRESETS))
+    p.add_argument("--patterns", type=lambda s: s.split(","), default=list(PATTERNS),
+                   help="query patterns: random (worst case) and frame (a rendered frame)")
     p.add_argument("--codebook-mb", type=float, default=12.0,
                    help="size of the benchmark material's codebooks (default 12 MiB)")
     p.add_argument("--repeats", type=int, default=3)
@@ -183,8 +191,12 @@ def main(args: argparse.Namespace) -> int:
     for preset in args.presets:
         if preset not in PRESETS:
             raise ValueError(f"unknown preset {preset!r} (one of: {', '.join(PRESETS)})")
+    for pattern in args.patterns:
+        if pattern not in PATTERNS:
+            raise ValueError(f"unknown pattern {pattern!r} (one of: {', '.join(PATTERNS)})")
     previous = json.loads(args.previous.read_text()) if args.previous else None
-    result = run(args.batches, args.presets, args.codebook_mb, args.repeats, args.device, previous)
+    result = run(args.batches, args.presets, args.patterns, args.codebook_mb, args.repeats,
+                 args.device, previous)
     print_table(result)
     args.json.parent.mkdir(parents=True, exist_ok=True)
     args.json.write_text(json.dumps(result, indent=1))

@@ -153,3 +153,25 @@ def to_vectors(coords: np.ndarray) -> np.ndarray:
     c = np.asarray(coords, np.float64)
     return np.concatenate([c[:, :2], direction(c[:, 2], c[:, 3]), direction(c[:, 4], c[:, 5])],
                           axis=1).astype(np.float32)
+
+
+def frame_coords(n: int, seed: int = 0, tiles: float = 8.0, dtype=np.float32) -> np.ndarray:
+    """Angles-layout rows as a renderer asks for them: the pixels of a 16:9 frame, in scanline
+    order, looking down at a textured plane (`tiles` repeats across the frame) lit by a point
+    light. Neighbouring rows have neighbouring u, v and directions: the coherent counterpart
+    of `random_coords` for benchmarks."""
+    rng = np.random.default_rng(seed)
+    width = max(1, int(round(np.sqrt(n * 16 / 9))))
+    k = np.arange(n)
+    px, py = (k % width) / width, (k // width) / max(1, n // width)
+    # a plane z = 0 under a camera at height 1 tilted 40 degrees; points on a [0, 2] x [0, 1.2] patch
+    x, y = 2 * px, 1.2 * py
+    camera = np.array([1.0, -0.8, 1.0]) + rng.normal(0, 0.01, 3)
+    light = np.array([0.3, 0.5, 1.5])
+    to_view = camera - np.stack([x, y, np.zeros(n)], 1)
+    to_light = light - np.stack([x, y, np.zeros(n)], 1)
+    wv = to_view / np.linalg.norm(to_view, axis=1, keepdims=True)
+    wi = to_light / np.linalg.norm(to_light, axis=1, keepdims=True)
+    u, v = tiles * x / 2, tiles * y / 2
+    return np.stack([u, v, np.arccos(wi[:, 2]), np.arctan2(wi[:, 1], wi[:, 0]),
+                     np.arccos(wv[:, 2]), np.arctan2(wv[:, 1], wv[:, 0])], 1).astype(dtype)

@@ -1,0 +1,134 @@
+"""`mlvq bench accuracy`: run time against error, and numerical stability on hard inputs.
+
+Table 1, for each quality preset on a real material (the embedded default unless `--material`):
+the kernel's rate, its float32 error against the float64 reference of the same preset (what the
+device's arithmetic costs), and the preset's error against the float64 `full` decode (what the
+preset's shortcuts cost). Errors are relative RMSE (over the batch's RMS value) and the largest
+row error over the batch's largest value.
+
+Table 2, stress test: for every hard input class of `mlvq.testing.hard_coords` (poles, grazing,
+wrap-around, texel edges, huge u/v and phi, ...), the kernel's error against the float64
+reference, for every preset and both layouts.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from importlib import resources
+from pathlib import Path
+
+import numpy as np
+
+from mlvq.kernels import PRESETS, ReferenceEvaluator
+from mlvq.kernels.opencl import Device, OpenCLEvaluator
+from mlvq.materialset import MaterialSet
+from mlvq.testing import frame_coords, hard_coords, random_coords, to_vectors
+
+
+def errors(got: np.ndarray, want: np.ndarray) -> dict[str, float]:
+    ok = np.isfinite(want).all(axis=1)
+    g, w = got[ok].astype(np.float64), want[ok]
+    rms = np.sqrt(np.mean(w ** 2)) if w.size else 0.0
+    diff = g - w
+    return {"rel_rmse": float(np.sqrt(np.mean(diff ** 2)) / rms) if rms > 0 else 0.0,
+            "max_row_over_max": float(np.abs(diff).max() / np.abs(w).max()) if w.size and np.abs(w).max() > 0 else 0.0}
+
+
+def default_material_path() -> Path:
+    return Path(str(resources.files("mlvq") / "data" / "default.mlvq"))
+
+
+def run(material_path: Path, rows: int, device_spec=None) -> dict:
+    mset = MaterialSet.read(material_path)
+    device = Device(device_spec, profiling=True)
+    kernel = OpenCLEvaluator(mset, device)
+    reference = ReferenceEvaluator(mset)
+    speed_error = []
+    for pattern, make in (("frame", frame_coords), ("random", random_coords)):
+        coords = make(rows, seed=7)
+        for name in mset.materials:
+            best = reference.evaluate(name, coords, "full")
+            for preset in PRESETS:
+                got = kernel.evaluate(name, coords, preset)
+                seconds = []
+                for _ in range(3):
+                    kernel.evaluate(name, coords, preset)
+                    seconds.append(kernel.last_dispatch["kernel_seconds"])
+                t0 = time.perf_counter()
+                own = reference.evaluate(name, coords, preset)
+                ref_seconds = time.perf_counter() - t0
+                speed_error.append({
+                    "pattern": pattern, "material": name, "preset": preset,
+                    "kernel_Mps": rows / min(seconds) / 1e6,
+                    "numpy_f64_Mps": rows / ref_seconds / 1e6,
+                    "float32_vs_float64": errors(got, own),
+                    "preset_vs_full_float64": errors(got, best)})
+    stability = []
+    first = next(iter(mset.materials.values()))
+    for label, coords in hard_coords(mset.grid, first.width, first.height, n=2000).items():
+        for preset in PRESETS:
+            for layout, rows_in in (("angles", coords), ("vectors", to_vectors(coords))):
+                got = kernel.evaluate(first.name, rows_in, preset, layout)
+                want = reference.evaluate(first.name, rows_in, preset, layout)
+                stability.append({"class": label, "preset": preset, "layout": layout,
+                                  **errors(got, want)})
+    kernel.release()
+    return {"benchmark": "accuracy", "device": device.name, "material": str(material_path),
+            "rows": rows, "speed_error": speed_error, "stability": stability}
+
+
+def print_tables(result: dict) -> None:
+    print(f"device: {result['device']}; material: {result['material']}; {result['rows']:,d} rows")
+    head = (f"{'pattern':7s} {'material':12s} {'preset':9s} {'kernel M/s':>10s} {'numpy64 M/s':>11s} "
+            f"{'f32 rmse':>9s} {'f32 max':>9s} {'vs full rmse':>12s} {'vs full max':>11s}")
+    print(head)
+    print("-" * len(head))
+    for r in result["speed_error"]:
+        a, b = r["float32_vs_float64"], r["preset_vs_full_float64"]
+        print(f"{r['pattern']:7s} {r['material'][:12]:12s} {r['preset']:9s} {r['kernel_Mps']:>10.2f} "
+              f"{r['numpy_f64_Mps']:>11.3f} {a['rel_rmse']:>9.1e} {a['max_row_over_max']:>9.1e} "
+              f"{b['rel_rmse']:>12.2e} {b['max_row_over_max']:>11.2e}")
+    print()
+    print("stability: kernel (float32) vs float64 reference on hard inputs, worst over the presets")
+    worst: dict[tuple[str, str], dict[str, float]] = {}
+    for r in result["stability"]:
+        w = worst.setdefault((r["class"], r["layout"]), {"rel_rmse": 0.0, "max_row_over_max": 0.0})
+        w["rel_rmse"] = max(w["rel_rmse"], r["rel_rmse"])
+        w["max_row_over_max"] = max(w["max_row_over_max"], r["max_row_over_max"])
+    print(f"{'class':42s} {'layout':8s} {'rel rmse':>9s} {'max row':>9s}")
+    for (label, layout), w in worst.items():
+        print(f"{label:42s} {layout:8s} {w['rel_rmse']:>9.1e} {w['max_row_over_max']:>9.1e}")
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--material", type=Path, default=None,
+                   help="a .mlvq file (default: the embedded default material)")
+    p.add_argument("--rows", type=int, default=200_000)
+    p.add_argument("--device", default=None)
+    p.add_argument("--json", type=Path, default=Path("results/bench_accuracy.json"))
+
+
+def main(args: argparse.Namespace) -> int:
+    path = args.material or default_material_path()
+    if not path.exists():
+        raise FileNotFoundError(f"{path}: no such material file (pass --material FILE.mlvq)")
+    result = run(path, args.rows, args.device)
+    print_tables(result)
+    args.json.parent.mkdir(parents=True, exist_ok=True)
+    args.json.write_text(json.dumps(result, indent=1))
+    print(f"wrote {args.json}")
+    return 0
+
+
+def register_bench(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("accuracy", help="run time against error per preset; stability on hard inputs")
+    add_arguments(p)
+    p.set_defaults(func=main)
+
+
+if __name__ == "__main__":
+    parser = argparse.ArgumentParser(prog="python -m mlvq.bench.accuracy", description=__doc__)
+    add_arguments(parser)
+    raise SystemExit(main(parser.parse_args()))
