@@ -97,6 +97,11 @@ def alpha_beta(a: np.ndarray, b: np.ndarray, c: np.ndarray):
     return alpha, beta, sin_beta
 
 
+def norm3(w: np.ndarray) -> np.ndarray:
+    """|w| of rows [N, 3] without overflow or underflow for huge or tiny vectors."""
+    return np.hypot(np.hypot(w[:, 0], w[:, 1]), w[:, 2])
+
+
 def onion_from_coords(coords: np.ndarray, layout: str = ANGLES, dtype=np.float64) -> Onion:
     """Rows of the angles layout (u, v, theta_i, phi_i, theta_v, phi_v) or the vectors layout
     (u, v, wi.xyz, wv.xyz) to grid terms, computed in `dtype`."""
@@ -121,7 +126,7 @@ def onion_from_coords(coords: np.ndarray, layout: str = ANGLES, dtype=np.float64
         phi_v = reduce_angle(np.sin(pv), np.cos(pv))
     else:
         wi, wv = x[:, 2:5], x[:, 5:8]
-        ni, nv = np.linalg.norm(wi, axis=1), np.linalg.norm(wv, axis=1)
+        ni, nv = norm3(wi), norm3(wv)
         valid &= (ni > 0) & (nv > 0)
         eps = np.asarray(HORIZON_EPS, dtype)
         visible = valid & (wi[:, 2] >= -eps * ni) & (wv[:, 2] >= -eps * nv)

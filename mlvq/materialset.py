@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import io
 import json
+import math
 import re
 import zipfile
 import zlib
@@ -24,6 +25,11 @@ VERSION = 1
 COLOR_MODELS = ("ycbcr", "yuv")
 BETA_SPACINGS = ("angle", "sine")
 MATERIAL_NAME = re.compile(r"[A-Za-z0-9._-]{1,64}")
+# What zipfile and zlib raise for a damaged archive: besides BadZipFile, a corrupt central
+# directory gives ValueError (negative seek), unknown compression or encryption flags give
+# NotImplementedError or RuntimeError.
+_ARCHIVE_ERRORS = (zipfile.BadZipFile, zipfile.LargeZipFile, OSError, EOFError, zlib.error,
+                   NotImplementedError, RuntimeError, ValueError)
 
 
 @dataclass(frozen=True)
@@ -189,7 +195,7 @@ class MaterialSet:
             zf = zipfile.ZipFile(path)
         except FileNotFoundError:
             raise
-        except (zipfile.BadZipFile, OSError, EOFError) as exc:
+        except _ARCHIVE_ERRORS as exc:
             raise MLVQFormatError("(archive)", f"not a readable ZIP archive: {exc}") from None
         with zf:
             head = _read_header(zf)
@@ -229,7 +235,7 @@ def _read_header(zf: zipfile.ZipFile) -> dict[str, Any]:
         raw = zf.read("header.json")
     except KeyError:
         raise MLVQFormatError("header.json", "missing from the archive") from None
-    except (zipfile.BadZipFile, OSError, EOFError, zlib.error) as exc:
+    except _ARCHIVE_ERRORS as exc:
         raise MLVQFormatError("header.json", f"cannot be read: {exc}") from None
     try:
         head = json.loads(raw.decode("utf-8"))
@@ -239,7 +245,8 @@ def _read_header(zf: zipfile.ZipFile) -> dict[str, Any]:
         raise MLVQFormatError("header.json", "must be a JSON object")
     if head.get("format") != FORMAT:
         raise MLVQFormatError("header.json", f"format must be {FORMAT!r}, got {head.get('format')!r}")
-    if head.get("version") != VERSION:
+    version = head.get("version")
+    if not isinstance(version, int) or isinstance(version, bool) or version != VERSION:
         raise MLVQFormatError("header.json", f"version {head.get('version')!r} is not supported "
                               f"(this reader reads version {VERSION})")
     if head.get("color_model") not in COLOR_MODELS:
@@ -298,7 +305,7 @@ def _parse_material_entries(head: dict[str, Any]) -> list[dict[str, Any]]:
                 raise MLVQFormatError("header.json", f"{where}.{key} must be an integer in "
                                       f"[1, 65536], got {v!r}")
         scale = e.get("rgb_scale", 1.0)
-        if not isinstance(scale, (int, float)) or isinstance(scale, bool) or not np.isfinite(scale):
+        if not isinstance(scale, (int, float)) or isinstance(scale, bool) or not _finite_float(scale):
             raise MLVQFormatError("header.json", f"{where}.rgb_scale must be a finite number, "
                                   f"got {scale!r}")
         out.append({"name": name, "width": e["width"], "height": e["height"],
@@ -306,12 +313,19 @@ def _parse_material_entries(head: dict[str, Any]) -> list[dict[str, Any]]:
     return out
 
 
+def _finite_float(x: int | float) -> bool:
+    try:
+        return math.isfinite(float(x))
+    except OverflowError:  # an integer beyond float range
+        return False
+
+
 def _read_npy(zf: zipfile.ZipFile, member: str) -> np.ndarray:
     try:
         raw = zf.read(member)
     except KeyError:
         raise MLVQFormatError(member, "missing from the archive") from None
-    except (zipfile.BadZipFile, OSError, EOFError, zlib.error) as exc:
+    except _ARCHIVE_ERRORS as exc:
         raise MLVQFormatError(member, f"cannot be read (truncated or corrupt archive?): {exc}") from None
     try:
         arr = np.load(io.BytesIO(raw), allow_pickle=False)

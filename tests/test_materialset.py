@@ -481,11 +481,8 @@ def test_unmodified_rebuild_reads():
         assert_sets_equal(mset, MaterialSet.read(build_zip(members, compression)))
 
 
-# Header defects that the reader should reject but currently does not handle as the contract asks.
+# Header defects that a lax check would let through.
 
-@pytest.mark.xfail(strict=True, reason="reader bug: header.json 'version': true passes the "
-                   "`head.get('version') != 1` check because True == 1 in Python; grid sizes "
-                   "already reject booleans, the version must too")
 def test_rejects_version_true():
     members = members_of(archive_bytes(base_set()))
     edit_header(lambda h: h.update(version=True))(members)
@@ -493,9 +490,6 @@ def test_rejects_version_true():
     assert err.member == HEADER and "version" in str(err)
 
 
-@pytest.mark.xfail(strict=True, reason="reader bug: an integer rgb_scale too large for a float "
-                   "(e.g. 10**400 written as digits in header.json) makes np.isfinite raise "
-                   "TypeError in _parse_material_entries instead of an MLVQFormatError")
 def test_rejects_huge_integer_rgb_scale():
     members = members_of(archive_bytes(base_set()))
     members[HEADER] = members[HEADER].replace(b'"rgb_scale": ', b'"rgb_scale": 1' + b"0" * 400
@@ -641,12 +635,6 @@ LEAKS = {
 }
 
 
-@pytest.mark.xfail(strict=True, reason="reader bug: MaterialSet.read lets zipfile's "
-                   "NotImplementedError (unsupported compression method, encryption/patched-data "
-                   "flags, 'zip file version'), RuntimeError ('is encrypted, password required') "
-                   "and ValueError ('negative seek value') escape instead of MLVQFormatError; "
-                   "_read_npy/_read_header and the ZipFile() call catch only BadZipFile, OSError, "
-                   "EOFError, zlib.error")
 @pytest.mark.parametrize("damage", list(LEAKS.values()), ids=list(LEAKS))
 def test_damaged_zip_structure_is_format_error(damage):
     _, raw = small_archive(False)
@@ -654,9 +642,6 @@ def test_damaged_zip_structure_is_format_error(damage):
         MaterialSet.read(damage(raw))
 
 
-@pytest.mark.xfail(strict=True, reason="reader bug: random byte flips in ZIP headers (outside "
-                   "member data) make MaterialSet.read raise NotImplementedError, RuntimeError or "
-                   "ValueError from zipfile instead of MLVQFormatError")
 def test_flips_anywhere_never_partial():
     mset, raw = small_archive(True)
     rng = np.random.default_rng(1)

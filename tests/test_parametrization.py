@@ -361,12 +361,6 @@ def test_vectors_scale_invariant(dtype, r, si, sv):
                                atol=tol)
 
 
-@pytest.mark.xfail(strict=True, reason="bug: the vectors layout computes |wi|, |wv| with "
-                   "np.linalg.norm (unscaled sum of squares), which overflows to inf for "
-                   "components above ~1.8e19 in float32 (~1.3e154 in float64) and underflows to 0 "
-                   "below ~1e-23 (~1e-162): huge vectors then make every row 'visible' (z >= "
-                   "-eps*inf) and the view look like the pole (phi_v = 0), tiny ones make a valid "
-                   "row invalid; the contract says vectors need not be unit length")
 @pytest.mark.parametrize("dtype,scale", [(np.float32, 1e20), (np.float32, 1e-23),
                                          (np.float64, 1e200), (np.float64, 1e-170)],
                          ids=["float32-1e20", "float32-1e-23", "float64-1e200", "float64-1e-170"])
