@@ -34,8 +34,8 @@ class Onion(NamedTuple):
     """Per-row query in grid terms; `valid` False marks rows that are NaN (bad input),
     `visible` False rows below the horizon (value 0, no codebook read)."""
 
-    u: np.ndarray          # wrapped to [0, 1)
-    v: np.ndarray          # wrapped to [0, 1)
+    u: np.ndarray          # as given (taps_texels reduces them modulo 1)
+    v: np.ndarray
     phi_v: np.ndarray      # reduced to [0, 2 pi)
     theta_v: np.ndarray    # clamped to [0, pi/2]
     alpha: np.ndarray      # [-pi/2, pi/2]
@@ -114,7 +114,7 @@ def onion_from_coords(coords: np.ndarray, layout: str = ANGLES, dtype=np.float64
     half_pi = np.asarray(HALF_PI, dtype)
     valid = np.isfinite(x).all(axis=1)
     x = np.where(valid[:, None], x, zero)  # keep NaN out of the arithmetic; rows are masked
-    u, v = wrap_unit(x[:, 0]), wrap_unit(x[:, 1])
+    u, v = x[:, 0], x[:, 1]
     if layout == ANGLES:
         ti, pi_, tv, pv = x[:, 2], x[:, 3], x[:, 4], x[:, 5]
         valid &= (ti >= 0) & (tv >= 0)
@@ -193,16 +193,24 @@ def beta_position(q: Onion, n_beta: int, spacing: str) -> np.ndarray:
 
 
 def texel_floor(x: np.ndarray, size: int) -> np.ndarray:
-    """floor(x * size) exactly, for x in [0, 1): the product of a float32 and an integer below
-    2**29 is exact in float64 (the kernel gets the same answer with an fma test)."""
+    """floor(x * size) exactly, for float32 or float64 x in [0, 1): the product of a float32 and
+    an integer below 2**29 is exact in float64."""
     return np.minimum(np.floor(x.astype(np.float64) * size).astype(np.int64), size - 1)
 
 
+def texel_index(u: np.ndarray, size: int) -> np.ndarray:
+    """The texel under u (any real, period 1) on an axis of `size` texels: computed in float64,
+    where u mod 1 is exact for float32 u (the kernel reaches the same index with fma tests)."""
+    return texel_floor(wrap_unit(u.astype(np.float64)), size)
+
+
 def taps_texels(u: np.ndarray, v: np.ndarray, width: int, height: int, bilinear: bool):
-    """Flat texel indices (row j = v, column i = u) and weights, shape [N, 1] or [N, 4]."""
+    """Flat texel indices (row j = v, column i = u) and weights, shape [N, 1] or [N, 4], for u, v
+    as given (any real, period 1)."""
     if not bilinear:
-        i, j = texel_floor(u, width), texel_floor(v, height)
+        i, j = texel_index(u, width), texel_index(v, height)
         return (j * width + i)[:, None], np.ones_like(u)[:, None]
+    u, v = wrap_unit(u), wrap_unit(v)
     half = np.asarray(0.5, u.dtype)
     s = u * np.asarray(width, u.dtype) - half
     t = v * np.asarray(height, v.dtype) - half

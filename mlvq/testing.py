@@ -143,6 +143,12 @@ def hard_coords(grid: Grid, width: int, height: int, n: int = 64, seed: int = 0)
     c[:, 1] = ulps(edge_v, rng.integers(-2, 3, n)) + rng.integers(-3, 4, n)
     cases["u, v next to texel edges"] = c
     c = base(); c[:, 0] = ulps(np.zeros(n, f32), -rng.integers(1, 3, n)); cases["u a tiny negative"] = c
+    # u, v in (-0.5, 0) next to -k/W: there 1 + u rounds in float32
+    c = base()
+    c[:, 0] = ulps(-(rng.integers(1, max(2, width // 2 + 1), n) / width).astype(f32), rng.integers(-2, 3, n))
+    c[:, 1] = ulps(-(rng.integers(1, max(2, height // 2 + 1), n) / height).astype(f32), rng.integers(-2, 3, n))
+    c[:, :2] = np.where(c[:, :2] <= -0.5, c[:, :2] + 0.25, c[:, :2])
+    cases["u, v small negative next to texel edges"] = c
     c = base(); c[:, 2] = rng.uniform(np.pi / 2 + 2e-6, np.pi, n); cases["light below the horizon"] = c
     c = base(); c[:, 4] = rng.uniform(np.pi / 2 + 2e-6, np.pi, n); cases["view below the horizon"] = c
     return {name: np.asarray(v, np.float32) for name, v in cases.items()}

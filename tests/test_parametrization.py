@@ -107,8 +107,8 @@ def test_ranges(dtype, r):
         assert np.isfinite(x).all() and (np.abs(x) <= half_pi).all(), (name, x)
     assert (q.theta_v >= 0).all() and (q.theta_v <= half_pi).all()
     assert (q.phi_v >= 0).all() and (q.phi_v < dtype(2 * np.pi)).all()
-    for name in ("u", "v"):
-        x = getattr(q, name)
+    for name in ("u", "v"):  # kept as given; wrap_unit reduces them into [0, 1)
+        x = pm.wrap_unit(getattr(q, name))
         assert (x >= 0).all() and (x < 1).all()
     assert (np.abs(q.sin_beta) <= 1).all()
     np.testing.assert_allclose(q.sin_beta, np.sin(q.beta.astype(np.float64)),
@@ -584,12 +584,13 @@ def test_texel_floor_exact_at_edges(width):
 @given(u=st.floats(-50, 50, width=32), width=st.sampled_from([7, 9, 10, 256, 1000, 333]))
 @example(u=float(np.float32(-9586981 * 2.0 ** -25)), width=7)
 @example(u=float(-np.nextafter(np.float32(0), np.float32(1))), width=10)
-def test_texel_from_float32_u_float64_path_exact(u, width):
-    """End to end in float64: wrap then texel_floor equals floor((u mod 1) * W) exactly."""
-    q = onion([[u, u, 0.5, 0.0, 0.5, 0.0]], np.float64)
-    got = int(pm.texel_floor(q.u, width)[0])
+def test_texel_from_float32_u_exact_in_both_dtypes(u, width):
+    """End to end, float32 and float64 evaluation alike: texel_index equals
+    floor((u mod 1) * W) exactly, also for u in (-0.5, 0) where 1 + u rounds in float32."""
     want = min(math.floor((Fraction(u) % 1) * width), width - 1)
-    assert got == want
+    for dtype in (np.float64, np.float32):
+        q = onion([[u, u, 0.5, 0.0, 0.5, 0.0]], dtype)
+        assert int(pm.texel_index(q.u, width)[0]) == want
 
 
 # -- taps ------------------------------------------------------------------------------------

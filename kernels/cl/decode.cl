@@ -107,7 +107,7 @@ __kernel void mlvq_decode(__global const float *restrict coords, __global float 
         const taps_t tb = taps_linear(beta_position(&q), N_BETA, NEAREST_LIGHT);
 
 #if BILINEAR_TEXEL
-        const floatV s = q.u * (float)width - 0.5f, t = q.v * (float)height - 0.5f;
+        const floatV s = wrap_unit(q.u) * (float)width - 0.5f, t = wrap_unit(q.v) * (float)height - 0.5f;
         const floatV s0 = floor(s), t0 = floor(t);
         const floatV ws = s - s0, wt = t - t0;
         /* s0, t0 >= -1, so adding the size before the modulo keeps them non-negative */
@@ -116,7 +116,7 @@ __kernel void mlvq_decode(__global const float *restrict coords, __global float 
         const uintV texel[TEXELS] = {j0 * width + i0, j0 * width + i1, j1 * width + i0, j1 * width + i1};
         const floatV texel_w[TEXELS] = {(1.0f - ws) * (1.0f - wt), ws * (1.0f - wt), (1.0f - ws) * wt, ws * wt};
 #else
-        const uintV texel[TEXELS] = {texel_floor(q.v, height) * width + texel_floor(q.u, width)};
+        const uintV texel[TEXELS] = {texel_index(q.v, height) * width + texel_index(q.u, width)};
         const floatV texel_w[TEXELS] = {1.0f};
 #endif
         /* Breadth first: every read of a level is issued before the next level needs them, so

@@ -13,7 +13,7 @@
 #define MLVQ_HALF_PI_F 1.57079632679489661923f
 
 typedef struct {
-    floatV u, v;        /* wrapped to [0, 1) */
+    floatV u, v;        /* as given; texel_index and wrap_unit reduce them */
     floatV phi_v;       /* any real angle; taps_cyclic reduces it */
     floatV theta_v;     /* [0, pi/2] */
     floatV alpha;       /* [-pi/2, pi/2] */
@@ -51,8 +51,8 @@ inline void load_query(const floatV *x, onion_t *q)
     const floatV nv = hypot(hypot(x[5], x[6]), x[7]);
     q->valid = isfinite(x[0]) & isfinite(x[1]) & isfinite(ni) & isfinite(nv) & (ni > 0.0f) & (nv > 0.0f);
     q->visible = q->valid & (x[4] >= -HORIZON_EPS * ni) & (x[7] >= -HORIZON_EPS * nv);
-    q->u = wrap_unit(x[0]);
-    q->v = wrap_unit(x[1]);
+    q->u = x[0];
+    q->v = x[1];
     const floatV rho = hypot(x[5], x[6]);
     const intV pole = rho <= POLE_EPS * nv;
     const floatV safe_rho = select(rho, (floatV)(1.0f), pole);
@@ -75,8 +75,8 @@ inline void load_query(const floatV *x, onion_t *q)
     q->valid = isfinite(x[0]) & isfinite(x[1]) & isfinite(ti) & isfinite(pi) & isfinite(tv)
                & isfinite(pv) & (ti >= 0.0f) & (tv >= 0.0f);
     q->visible = q->valid & (ti <= HORIZON_THETA) & (tv <= HORIZON_THETA);
-    q->u = wrap_unit(x[0]);
-    q->v = wrap_unit(x[1]);
+    q->u = x[0];
+    q->v = x[1];
     q->theta_v = fmin(tv, MLVQ_HALF_PI_F);
     q->phi_v = pv;
     floatV cos_ti, cos_dh;
@@ -153,12 +153,17 @@ inline floatV beta_position(const onion_t *q)
 #endif
 }
 
-/* floor(x * size) exactly for x in [0, 1): fma finds the products that rounded up to an integer. */
-inline uintV texel_floor(floatV x, uint size)
+/* The texel under u on an axis of `size` texels, floor((u mod 1) * size), exactly. u - floor(u)
+ * is exact except for u in (-0.5, 0), where 1 + u rounds: there the texel is
+ * size + floor(u * size). fma finds the products that rounded up to an integer. */
+inline uintV texel_index(floatV u, uint size)
 {
     const float s = (float)size;
+    const intV small_negative = (u < 0.0f) & (u > -0.5f);
+    const floatV x = select(u - floor(u), u, small_negative);
     floatV f = floor(x * s);
     f = select(f, f - 1.0f, fma(x, (floatV)(s), -f) < 0.0f);
+    f = select(f, f + s, f < 0.0f);
     return min(convert_uintV(f), (uintV)(size - 1));
 }
 
