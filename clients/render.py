@@ -1,0 +1,449 @@
+"""`mlvq render`: ray-cast a scene of BTF-textured analytic shapes and write OpenEXR (and PNG).
+
+    python -m mlvq.clients.render --local wool.mlvq -o ball.exr --png ball.png      # default scene
+    python -m mlvq.clients.render scene.json --url http://10.0.0.5:8000 --url http://10.0.0.6:8000
+
+One primary ray per pixel centre finds the nearest shape; at each hit the light and view
+directions go into the shape's tangent frame (N = +z, T = +u = +x, B = +v = +y) and the BTF is
+evaluated in the vectors layout (u, v, wi, wv) (or the angles layout with --layout angles).
+Pixel radiance = sum over lights of BTF * irradiance, where irradiance is intensity / r^2 for a
+point light and the given irradiance for a directional one; the BTF is taken to include
+cos(theta_i), as measured BTFs do (the scene's `"cosine": true` multiplies it in otherwise).
+Only rows that can contribute are sent: pixels with no surface, lights or viewer below the local
+horizon, shadowed points and black lights are skipped before any coordinates are built, and the
+remaining rows go in one batch per material (all lights together), through the mlvq service
+(--url, repeatable) or a local evaluator (--local FILE.mlvq, --backend opencl|numpy). With
+neither, the packaged default material is rendered locally. Scene format: mlvq.clients.scene.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import os
+import sys
+import time
+from dataclasses import dataclass
+from importlib import resources
+from pathlib import Path
+from typing import Protocol, Sequence
+
+import numpy as np
+
+from mlvq.clients.scene import (Scene, SceneError, Surface, default_scene_json, dot, load_scene,
+                                parse_scene)
+from mlvq.errors import MLVQError
+
+logger = logging.getLogger(__name__)
+
+QUALITIES = ("standard", "full", "fast")
+LAYOUTS = ("vectors", "angles")
+AOVS = ("hit", "uv", "object")
+SHADOW_OFFSET = 1e-6  # shadow-ray origins move this far (times 1 + |p|) off the surface
+
+
+# -- backends ----------------------------------------------------------------------------------
+
+class Backend(Protocol):
+    """What the renderer needs from an evaluator: names and `[N, 3]` float32 linear RGB."""
+
+    def materials(self) -> list[str]: ...
+
+    def prepare(self, quality: str, layout: str) -> None: ...
+
+    def evaluate(self, material: str, coords: np.ndarray, quality: str, layout: str) -> np.ndarray: ...
+
+    def close(self) -> None: ...
+
+
+class LocalBackend:
+    """A `.mlvq` file decoded in this process by `make_evaluator` (opencl or numpy)."""
+
+    def __init__(self, path: str | Path, backend: str = "opencl"):
+        from mlvq.kernels import make_evaluator
+        from mlvq.materialset import MaterialSet
+        self.mset = MaterialSet.read(path)
+        self.evaluator = make_evaluator(self.mset, backend)
+        self.description = f"{backend} evaluator on {path}"
+
+    def materials(self) -> list[str]:
+        return list(self.mset.materials)
+
+    def prepare(self, quality: str, layout: str) -> None:
+        prepare = getattr(self.evaluator, "prepare", None)  # OpenCL: build the kernel now
+        if prepare:
+            prepare(quality, layout)
+
+    def evaluate(self, material: str, coords: np.ndarray, quality: str, layout: str) -> np.ndarray:
+        return np.asarray(self.evaluator.evaluate(material, coords, quality, layout), np.float32)
+
+    def close(self) -> None:
+        release = getattr(self.evaluator, "release", None)  # only the OpenCL one holds a device
+        if release:
+            release()
+
+
+class ServiceBackend:
+    """One or more mlvq servers through the Python client (chunked, pipelined, retried)."""
+
+    def __init__(self, urls: Sequence[str], **client_options):
+        from mlvq.clients.client import Client
+        self.client = Client(list(urls), **client_options)
+        self.description = "service at " + ", ".join(self.client.urls)
+
+    def materials(self) -> list[str]:
+        return [m["name"] for m in self.client.materials()]
+
+    def prepare(self, quality: str, layout: str) -> None:
+        """Nothing to do: a server is ready only once its kernels are built."""
+
+    def evaluate(self, material: str, coords: np.ndarray, quality: str, layout: str) -> np.ndarray:
+        return self.client.evaluate(material, coords, quality=quality, layout=layout)
+
+    def close(self) -> None:
+        self.client.close()
+
+
+def packaged_default() -> Path | None:
+    path = resources.files("mlvq") / "data" / "default.mlvq"
+    return Path(str(path)) if path.is_file() else None
+
+
+# -- geometry ----------------------------------------------------------------------------------
+
+@dataclass
+class Hits:
+    """Primary-ray hits, one entry per covered pixel."""
+
+    pixel: np.ndarray   # flat pixel index [M]
+    obj: np.ndarray     # object index [M]
+    point: np.ndarray   # [M, 3]
+    view: np.ndarray    # unit direction to the camera [M, 3]
+    surf: Surface       # frame already flipped towards the viewer on two-sided shapes
+
+
+def nearest(scene: Scene, origin: np.ndarray, d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(t [N], object index [N], -1 on a miss) of the nearest hit along each ray."""
+    best = np.full(d.shape[0], np.inf)
+    obj = np.full(d.shape[0], -1, np.int32)
+    for k, shape in enumerate(scene.objects):
+        t = shape.intersect(origin, d)
+        closer = t < best
+        best = np.where(closer, t, best)
+        obj[closer] = k
+    return best, obj
+
+
+def occluded(scene: Scene, origin: np.ndarray, d: np.ndarray, tmax: np.ndarray) -> np.ndarray:
+    """Whether anything lies between each origin and distance tmax along d."""
+    blocked = np.zeros(d.shape[0], bool)
+    for shape in scene.objects:
+        blocked |= shape.intersect(origin, d) < tmax
+    return blocked
+
+
+def trace(scene: Scene) -> Hits:
+    origin, d = scene.camera.rays()
+    t, obj = nearest(scene, origin, d)
+    pixel = np.flatnonzero(obj >= 0)
+    obj, d = obj[pixel], d[pixel]
+    point = origin + t[pixel, None] * d
+    m = pixel.size
+    surf = Surface(np.empty((m, 2)), np.empty((m, 3)), np.empty((m, 3)), np.empty((m, 3)))
+    for k, shape in enumerate(scene.objects):
+        sel = obj == k
+        if not sel.any():
+            continue
+        s = shape.surface(point[sel])
+        if shape.two_sided:
+            back = dot(s.normal, -d[sel]) < 0  # seen from behind: the viewer's side is +z
+            s.normal[back] *= -1
+            s.bitangent[back] *= -1
+        surf.uv[sel], surf.tangent[sel], surf.bitangent[sel], surf.normal[sel] = \
+            s.uv, s.tangent, s.bitangent, s.normal
+    return Hits(pixel, obj, point, -d, surf)
+
+
+def to_local(surf: Surface, w: np.ndarray) -> np.ndarray:
+    """World directions [M, 3] in the tangent frame: (w . T, w . B, w . N)."""
+    return np.stack([dot(w, surf.tangent), dot(w, surf.bitangent), dot(w, surf.normal)], axis=1)
+
+
+def build_coords(uv: np.ndarray, wi: np.ndarray, wv: np.ndarray, layout: str) -> np.ndarray:
+    """float32 rows for the evaluator from float64 uv [M, 2] and local unit directions [M, 3]."""
+    uv = uv - np.floor(uv)  # wrap in float64 so large tiling scales keep float32 precision
+    if layout == "vectors":
+        return np.concatenate([uv, wi, wv], axis=1).astype(np.float32)
+    if layout != "angles":
+        raise ValueError(f"unknown layout {layout!r} (one of: {', '.join(LAYOUTS)})")
+
+    def polar(w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        # atan2 forms are exact at the pole (phi = 0 there, as DESIGN.md section 1 wants)
+        return np.arctan2(np.hypot(w[:, 0], w[:, 1]), w[:, 2]), np.arctan2(w[:, 1], w[:, 0]) % (2 * np.pi)
+    ti, pi_ = polar(wi)
+    tv, pv = polar(wv)
+    return np.stack([uv[:, 0], uv[:, 1], ti, pi_, tv, pv], axis=1).astype(np.float32)
+
+
+# -- shading -----------------------------------------------------------------------------------
+
+@dataclass
+class RenderStats:
+    width: int
+    height: int
+    lights: int
+    candidate_rows: int = 0   # pixels x lights: what a renderer sending everything would send
+    no_surface: int = 0       # rows skipped: the pixel's ray hit nothing
+    below_horizon: int = 0    # rows skipped: light or viewer under the local horizon
+    dark: int = 0             # rows skipped: the light delivers no irradiance there
+    shadowed: int = 0         # rows skipped: a shadow ray was blocked
+    evaluated: int = 0        # rows sent to the evaluator
+    requests: int = 0         # evaluate calls (one per material)
+    setup_s: float = 0.0      # evaluator preparation (kernel build), outside eval_s
+    trace_s: float = 0.0
+    eval_s: float = 0.0
+    total_s: float = 0.0
+
+    @property
+    def skipped(self) -> int:
+        return self.candidate_rows - self.evaluated
+
+    def summary(self) -> str:
+        rate = self.evaluated / self.eval_s if self.eval_s > 0 else 0.0
+        return (f"{self.width}x{self.height}, {self.lights} light(s): {self.evaluated:,} rows "
+                f"evaluated, {self.skipped:,} of {self.candidate_rows:,} skipped (no surface "
+                f"{self.no_surface:,}, below horizon {self.below_horizon:,}, shadowed "
+                f"{self.shadowed:,}, dark {self.dark:,}); evaluation {self.eval_s:.3f} s in "
+                f"{self.requests} request(s) ({rate:,.0f} rows/s); set-up {self.setup_s:.3f} s; "
+                f"tracing {self.trace_s:.3f} s; "
+                f"total {self.total_s:.3f} s")
+
+
+@dataclass
+class Image:
+    rgb: np.ndarray        # float32 [H, W, 3], linear
+    hit: np.ndarray        # bool [H, W]
+    uv: np.ndarray         # float32 [H, W, 2], scaled (not wrapped); 0 where nothing was hit
+    object_id: np.ndarray  # uint32 [H, W]: 0 for no surface, k + 1 for scene.objects[k]
+    stats: RenderStats
+
+
+def render(scene: Scene, backend: Backend, *, quality: str = "standard",
+           layout: str = "vectors") -> Image:
+    """Render `scene`, evaluating only the rows that can contribute."""
+    t_start = time.perf_counter()
+    cam = scene.camera
+    npix = cam.width * cam.height
+    stats = RenderStats(cam.width, cam.height, len(scene.lights),
+                        candidate_rows=npix * len(scene.lights))
+    backend.prepare(quality, layout)
+    stats.setup_s = time.perf_counter() - t_start
+    hits = trace(scene)
+    stats.no_surface = (npix - hits.pixel.size) * len(scene.lights)
+    wv = to_local(hits.surf, hits.view)
+
+    # Per light: the hit rows it lights and the irradiance there.
+    lit: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []  # (rows into hits, wi local, E)
+    for light in scene.lights:
+        wi_world, dist, irradiance = light.toward(hits.point)
+        wi = to_local(hits.surf, wi_world)
+        above = (wi[:, 2] > 0) & (wv[:, 2] > 0)
+        bright = above & (irradiance.max(axis=1) > 0)
+        stats.below_horizon += int((~above).sum())
+        stats.dark += int((above & ~bright).sum())
+        rows = np.flatnonzero(bright)
+        if scene.shadows and rows.size:
+            p = hits.point[rows]
+            offset = SHADOW_OFFSET * (1 + np.abs(p).max(axis=1, keepdims=True))
+            blocked = occluded(scene, p + offset * hits.surf.normal[rows], wi_world[rows],
+                               dist[rows])
+            stats.shadowed += int(blocked.sum())
+            rows = rows[~blocked]
+        e = irradiance[rows] * (wi[rows, 2:3] if scene.cosine else 1.0)
+        lit.append((rows, wi[rows], e))
+    stats.trace_s = time.perf_counter() - t_start - stats.setup_s
+
+    rgb = np.zeros((npix, 3))  # float64 sums, float32 image
+    materials = np.array([o.material for o in scene.objects])
+    for material in scene.materials:
+        mine = np.isin(hits.obj, np.flatnonzero(materials == material))
+        parts = [(rows[mine[rows]], wi[mine[rows]], e[mine[rows]]) for rows, wi, e in lit]
+        rows = np.concatenate([p[0] for p in parts])
+        if rows.size == 0:
+            continue
+        coords = build_coords(hits.surf.uv[rows], np.concatenate([p[1] for p in parts]),
+                              wv[rows], layout)
+        t0 = time.perf_counter()
+        values = backend.evaluate(material, coords, quality, layout)
+        stats.eval_s += time.perf_counter() - t0
+        stats.requests += 1
+        stats.evaluated += rows.size
+        # Several lights may add to one pixel: sum by pixel (bincount is a fast np.add.at).
+        contrib = values * np.concatenate([p[2] for p in parts])
+        for c in range(3):
+            rgb[:, c] += np.bincount(hits.pixel[rows], contrib[:, c], minlength=npix)
+        logger.info("material %s: %d rows", material, rows.size)
+
+    hit = np.zeros(npix, bool)
+    hit[hits.pixel] = True
+    uv = np.zeros((npix, 2), np.float32)
+    uv[hits.pixel] = hits.surf.uv
+    object_id = np.zeros(npix, np.uint32)
+    object_id[hits.pixel] = hits.obj + 1
+    shape = (cam.height, cam.width)
+    stats.total_s = time.perf_counter() - t_start
+    return Image(rgb.astype(np.float32).reshape(*shape, 3), hit.reshape(shape), uv.reshape(*shape, 2),
+                 object_id.reshape(shape), stats)
+
+
+# -- output ------------------------------------------------------------------------------------
+
+def write_exr(path: str | Path, image: Image, *, half: bool = True,
+              aovs: Sequence[str] = ()) -> None:
+    """Linear RGB (half or float) plus optional AOV channels: `hit` (float 0/1), `uv.u`/`uv.v`
+    (float), `object` (uint, 0 = no surface, k + 1 = object k)."""
+    import OpenEXR
+    channels: dict[str, np.ndarray] = {
+        "RGB": np.ascontiguousarray(image.rgb, np.float16 if half else np.float32)}
+    for aov in aovs:
+        if aov == "hit":
+            channels["hit"] = image.hit.astype(np.float32)
+        elif aov == "uv":
+            channels["uv.u"] = np.ascontiguousarray(image.uv[..., 0])
+            channels["uv.v"] = np.ascontiguousarray(image.uv[..., 1])
+        elif aov == "object":
+            channels["object"] = image.object_id
+        else:
+            raise ValueError(f"unknown AOV {aov!r} (one of: {', '.join(AOVS)})")
+    header = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}
+    with OpenEXR.File(header, channels) as exr:
+        exr.write(str(path))
+
+
+def srgb_preview(rgb: np.ndarray, exposure: float = 0.0) -> np.ndarray:
+    """uint8 sRGB-encoded [H, W, 3] of linear rgb scaled by 2^exposure and clipped to [0, 1]."""
+    x = np.clip(np.nan_to_num(rgb.astype(np.float64) * 2.0 ** exposure, nan=0.0), 0.0, 1.0)
+    srgb = np.where(x <= 0.0031308, 12.92 * x, 1.055 * x ** (1 / 2.4) - 0.055)
+    return np.round(srgb * 255).astype(np.uint8)
+
+
+def write_png(path: str | Path, image: Image, exposure: float = 0.0) -> None:
+    from PIL import Image as PILImage
+    PILImage.fromarray(srgb_preview(image.rgb, exposure), "RGB").save(path)
+
+
+# -- command line ------------------------------------------------------------------------------
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("scene", nargs="?", help="scene JSON (default: a sphere on a textured "
+                        "floor under a point light)")
+    where = parser.add_mutually_exclusive_group()
+    where.add_argument("--url", action="append", help="mlvq server URL (repeat to spread over "
+                       "several; env MLVQ_URL, comma-separated)")
+    where.add_argument("--local", metavar="FILE.mlvq", help="evaluate in this process "
+                       "(default: the packaged default material, when neither is given)")
+    parser.add_argument("--backend", choices=("opencl", "numpy"), default="opencl",
+                        help="local evaluator (with --local)")
+    parser.add_argument("--quality", choices=QUALITIES, default="standard", help="quality preset")
+    parser.add_argument("--layout", choices=LAYOUTS, default="vectors",
+                        help="coordinate layout sent to the evaluator")
+    parser.add_argument("--material", action="append", default=[], metavar="[OBJECT=]NAME",
+                        help="material for every object, or for the named object (repeatable)")
+    parser.add_argument("--width", type=int, help="image width (overrides the scene's)")
+    parser.add_argument("--height", type=int, help="image height (overrides the scene's)")
+    parser.add_argument("--no-shadows", action="store_true", help="skip shadow rays")
+    parser.add_argument("-o", "--out", default="render.exr", help="OpenEXR output")
+    parser.add_argument("--float", dest="half", action="store_false",
+                        help="32-bit float EXR channels (default: half)")
+    parser.add_argument("--png", help="also write an sRGB PNG preview here")
+    parser.add_argument("--exposure", type=float, default=0.0, help="PNG exposure in stops")
+    parser.add_argument("--aov", action="append", default=[], choices=AOVS,
+                        help="extra EXR channels: hit mask, uv, object id (repeatable)")
+    parser.add_argument("--token", default=os.environ.get("MLVQ_TOKEN"),
+                        help="bearer token for the service (env MLVQ_TOKEN)")
+    parser.add_argument("--chunk-rows", type=int, default=1 << 18, help="rows per request")
+    parser.add_argument("--concurrency", type=int, default=4, help="requests in flight")
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    parser = subparsers.add_parser("render", help="render a scene of BTF materials to OpenEXR",
+                                   description=__doc__,
+                                   formatter_class=argparse.RawDescriptionHelpFormatter)
+    add_arguments(parser)
+    parser.set_defaults(func=run)
+
+
+def open_backend(args: argparse.Namespace) -> Backend:
+    urls = args.url or [u for u in os.environ.get("MLVQ_URL", "").split(",") if u]
+    if urls and not args.local:
+        return ServiceBackend(urls, token=args.token, chunk_rows=args.chunk_rows,
+                              concurrency=args.concurrency)
+    path = args.local or packaged_default()
+    if path is None:
+        raise FileNotFoundError("no material: the packaged default mlvq/data/default.mlvq is "
+                                "missing; pass --local FILE.mlvq or --url URL")
+    return LocalBackend(path, args.backend)
+
+
+def material_mapping(specs: Sequence[str]) -> dict[str | None, str]:
+    out: dict[str | None, str] = {}
+    for spec in specs:
+        obj, _, name = spec.rpartition("=")
+        out[obj or None] = name
+    return out
+
+
+def build_scene(args: argparse.Namespace, available: list[str]) -> Scene:
+    mapping = material_mapping(args.material)
+    if args.scene:
+        scene = load_scene(args.scene)
+    else:
+        first = [mapping[None]] if None in mapping else available
+        scene = parse_scene(default_scene_json(first))
+    scene.assign(mapping)
+    if args.width:
+        scene.camera.width = args.width
+    if args.height:
+        scene.camera.height = args.height
+    if args.no_shadows:
+        scene.shadows = False
+    scene.check_materials(available)
+    return scene
+
+
+def run(args: argparse.Namespace) -> int:
+    t0 = time.perf_counter()
+    backend = open_backend(args)
+    try:
+        scene = build_scene(args, backend.materials())
+        logger.info("rendering with the %s", backend.description)
+        image = render(scene, backend, quality=args.quality, layout=args.layout)
+    finally:
+        backend.close()
+    write_exr(args.out, image, half=args.half, aovs=args.aov)
+    if args.png:
+        write_png(args.png, image, args.exposure)
+    print(image.stats.summary(), file=sys.stderr)
+    print(f"wall {time.perf_counter() - t0:.3f} s (with set-up and output) -> {args.out}"
+          + (f", {args.png}" if args.png else ""), file=sys.stderr)
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m mlvq.clients.render", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("-v", "--verbose", action="count", default=0, help="more log output")
+    add_arguments(parser)
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.WARNING - 10 * min(args.verbose, 2),
+                        format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    try:
+        return run(args)
+    except (MLVQError, SceneError, ValueError, KeyError, OSError) as exc:
+        message = exc.args[0] if isinstance(exc, KeyError) and exc.args else exc
+        print(f"mlvq render: error: {message}", file=sys.stderr)
+        return 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
