@@ -45,7 +45,6 @@ that store reflectance without it.
 from __future__ import annotations
 
 import json
-import logging
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -54,8 +53,6 @@ from typing import Any, Iterable
 import numpy as np
 
 from mlvq.errors import MLVQError
-
-logger = logging.getLogger(__name__)
 
 T_MIN = 1e-7  # ray parameter below which a hit counts as the ray's own origin
 INF = np.inf
@@ -161,9 +158,9 @@ def _orthonormal(a: np.ndarray) -> np.ndarray:
     return normalize(np.cross(a, axis))
 
 
-def _nearest_root(b: np.ndarray, disc: np.ndarray, a: np.ndarray | float = 1.0) -> tuple[np.ndarray, np.ndarray]:
-    """Both roots (near, far) of a t^2 + 2 b t + c with discriminant disc = b^2 - a c; NaN-free,
-    inf where disc < 0."""
+def _roots(b: np.ndarray, disc: np.ndarray, a: np.ndarray | float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+    """Both roots (near, far) of a t^2 + 2 b t + c given disc = b^2 - a c; inf where disc < 0
+    (and inf or NaN where a = 0, which callers reject with isfinite)."""
     ok = disc >= 0
     s = np.sqrt(np.where(ok, disc, 0.0))
     with np.errstate(divide="ignore", invalid="ignore"):
@@ -223,7 +220,7 @@ class Sphere(Shape):
         oc = origin - self.center
         b = dot(np.broadcast_to(oc, d.shape), d)
         c = dot(oc, oc) - self.radius ** 2
-        t0, t1 = _nearest_root(b, b * b - c)
+        t0, t1 = _roots(b, b * b - c)
         return np.where(t0 > T_MIN, t0, np.where(t1 > T_MIN, t1, INF))
 
     def surface(self, p: np.ndarray) -> Surface:
@@ -261,7 +258,7 @@ class Cylinder(Shape):
         dp, op = self._perp(d), self._perp(oc)
         a = dot(dp, dp)
         b = dot(op, dp)
-        t0, t1 = _nearest_root(b, b * b - a * (dot(op, op) - self.radius ** 2), a)
+        t0, t1 = _roots(b, b * b - a * (dot(op, op) - self.radius ** 2), a)
         out = np.full(d.shape[0], INF)
         for t in (t1, t0):  # t0 last: the nearer valid root wins
             with np.errstate(invalid="ignore"):
