@@ -3,6 +3,7 @@
     eval, info, devices   mlvq.kernels.cli
     serve                 mlvq.service.cli
     client                mlvq.clients.cli
+    render                mlvq.clients.render
     synth, compress, ...  mlvq.encoder.cli
     bench kernel|service|rd   mlvq.bench.cli
 """
@@ -18,8 +19,8 @@ from mlvq import __version__
 from mlvq.errors import MLVQError
 
 # Modules with `register(subparsers)`; each adds its subcommands with `func=` set.
-SUBCOMMAND_MODULES = ("mlvq.kernels.cli", "mlvq.service.cli", "mlvq.clients.cli", "mlvq.encoder.cli",
-                      "mlvq.bench.cli")
+SUBCOMMAND_MODULES = ("mlvq.kernels.cli", "mlvq.service.cli", "mlvq.clients.cli",
+                      "mlvq.clients.render", "mlvq.encoder.cli", "mlvq.bench.cli")
 
 
 def build_parser() -> argparse.ArgumentParser:
