@@ -163,7 +163,13 @@ class DeviceWorker:
                 continue
             batch = self._take_batch()
             if batch:
-                self._dispatch(batch)
+                try:
+                    self._dispatch(batch)
+                except Exception:  # the thread must outlive any bug, or every request hangs
+                    logger.exception("dispatch of %d requests failed", len(batch))
+                    for job in batch:  # answered ones ignore this
+                        job.deliver(Internal("the device worker failed on this request"),
+                                    error=True)
             elif self._stopping:
                 break
         for lset in list(self._resident):
@@ -222,7 +228,10 @@ class DeviceWorker:
         coords = head.coords if len(batch) == 1 else np.concatenate([j.coords for j in batch])
         start = time.perf_counter()
         try:
-            rgb = ev.evaluate(head.material, coords, head.quality, head.layout)
+            rgb = np.asarray(ev.evaluate(head.material, coords, head.quality, head.layout))
+            if rgb.shape != (len(coords), 3):  # scattering it would answer others wrongly
+                raise RuntimeError(f"the evaluator answered shape {list(rgb.shape)} for "
+                                   f"{len(coords)} rows")
         except Exception:
             if len(batch) > 1:  # one request's trouble must not fail the others: go one by one
                 for job in batch:

@@ -46,6 +46,13 @@ class TooLarge(ServiceError):
     grpc_code = grpc.StatusCode.RESOURCE_EXHAUSTED
 
 
+class UnsupportedMedia(ServiceError):
+    """A request body of a Content-Type the route does not read."""
+
+    http_status = 415
+    grpc_code = grpc.StatusCode.INVALID_ARGUMENT
+
+
 class Unavailable(ServiceError):
     """Queue full, server shutting down or not ready: try again after `retry_after` seconds."""
 

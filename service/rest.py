@@ -17,11 +17,13 @@ from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse, Response
 from starlette.exceptions import HTTPException as StarletteHTTPException
+from starlette.requests import ClientDisconnect
 
 from mlvq.service import wire
 from mlvq.service.config import ServiceConfig
 from mlvq.service.core import Core
-from mlvq.service.errors import BadRequest, NotFound, ServiceError, TooLarge, Unauthorized, Unavailable
+from mlvq.service.errors import (BadRequest, NotFound, ServiceError, TooLarge, Unauthorized,
+                                 Unavailable, UnsupportedMedia)
 
 logger = logging.getLogger(__name__)
 
@@ -74,9 +76,12 @@ def error_response(exc: ServiceError) -> JSONResponse:
 
 
 async def read_body(request: Request, limit: int) -> bytearray:
-    """The whole body in one preallocated buffer (one copy from the socket chunks), 413 past
-    `limit` before reading when Content-Length says so, or as soon as it is passed."""
+    """The whole body in one buffer, 413 past `limit` before reading when Content-Length says
+    so, or as soon as it is passed. The buffer grows with what arrives (as fast as writing
+    into a preallocated one): a Content-Length alone never reserves memory, so clients that
+    announce the limit and send nothing cannot exhaust the server."""
     length = request.headers.get("content-length")
+    n = None
     if length is not None:
         try:
             n = int(length)
@@ -85,22 +90,17 @@ async def read_body(request: Request, limit: int) -> bytearray:
         if n > limit:
             raise TooLarge(f"body of {n} bytes is over the limit of {limit} bytes "
                            "(--max-body-bytes); split the request")
-        buf = bytearray(n)
-        pos = 0
-        async for chunk in request.stream():
-            if pos + len(chunk) > n:
-                raise BadRequest(f"body is longer than its Content-Length {n}")
-            buf[pos:pos + len(chunk)] = chunk
-            pos += len(chunk)
-        if pos != n:
-            raise BadRequest(f"body ended after {pos} of {n} bytes (Content-Length)")
-        return buf
     buf = bytearray()
-    async for chunk in request.stream():
-        buf += chunk
-        if len(buf) > limit:
-            raise TooLarge(f"body is over the limit of {limit} bytes (--max-body-bytes); "
-                           "split the request")
+    try:
+        async for chunk in request.stream():
+            buf += chunk
+            if len(buf) > limit:
+                raise TooLarge(f"body is over the limit of {limit} bytes (--max-body-bytes); "
+                               "split the request")
+    except ClientDisconnect:
+        raise ClientGone() from None
+    if n is not None and len(buf) != n:
+        raise BadRequest(f"body ended after {len(buf)} of {n} bytes (Content-Length)")
     return buf
 
 
@@ -129,6 +129,36 @@ class ClientGone(Exception):
     """The client closed the connection before its answer was ready."""
 
 
+class CatchBugs:
+    """ASGI middleware: an unexpected exception becomes a JSON 500 (logged with its traceback)
+    and the connection stays usable. Starlette's own `Exception` handler answers too, but then
+    re-raises, and uvicorn drops the connection, failing the client's next request on it."""
+
+    def __init__(self, app: Any):
+        self.app = app
+
+    async def __call__(self, scope: Any, receive: Any, send: Any) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        started = False
+
+        async def tracked(message: Any) -> None:
+            nonlocal started
+            if message["type"] == "http.response.start":
+                started = True
+            await send(message)
+        try:
+            await self.app(scope, receive, tracked)
+        except Exception as exc:
+            if started:
+                raise  # too late for an answer; uvicorn closes the connection
+            logger.exception("unexpected error on %s %s", scope.get("method"), scope.get("path"))
+            response = JSONResponse({"error": f"internal error: {type(exc).__name__}: {exc}"},
+                                    500)
+            await response(scope, receive, send)
+
+
 def _media(value: str | None) -> str | None:
     """The media type of a Content-Type or Accept value that we speak, if any."""
     for part in (value or "").split(","):
@@ -138,6 +168,18 @@ def _media(value: str | None) -> str | None:
         if media in wire.MEDIA_TYPES:
             return media
     return None
+
+
+def _body_media(content_type: str | None) -> str:
+    """The body type of /evaluate: octet-stream when unnamed, 415 for one we do not read
+    (text/plain or a form is not float32 rows, whatever its length)."""
+    if content_type is None or not content_type.strip():
+        return wire.OCTETS
+    media = _media(content_type)
+    if media is None:
+        raise UnsupportedMedia(f"Content-Type {content_type!r} is not a body this route reads; "
+                               f"send {wire.OCTETS} (float32 rows), {wire.NPY} or {wire.JSON}")
+    return media
 
 
 def create_app(config: ServiceConfig, core: Core | None = None) -> FastAPI:
@@ -167,6 +209,7 @@ def create_app(config: ServiceConfig, core: Core | None = None) -> FastAPI:
     app.state.core = core
     app.state.grpc_port = None
 
+    app.add_middleware(CatchBugs)
     if config.token:
         app.add_middleware(BearerAuth, token=config.token)
 
@@ -194,11 +237,6 @@ def create_app(config: ServiceConfig, core: Core | None = None) -> FastAPI:
                  for e in exc.errors()]
         return JSONResponse({"error": "; ".join(parts)}, 400)
 
-    @app.exception_handler(Exception)
-    async def on_bug(request: Request, exc: Exception) -> JSONResponse:
-        logger.exception("unexpected error on %s %s", request.method, request.url.path)
-        return JSONResponse({"error": f"internal error: {type(exc).__name__}: {exc}"}, 500)
-
     # -- REST (DESIGN.md section 6) -----------------------------------------------------------
     @app.post("/evaluate")
     async def evaluate(request: Request) -> Response:
@@ -208,7 +246,7 @@ def create_app(config: ServiceConfig, core: Core | None = None) -> FastAPI:
         t0 = time.perf_counter()
         metrics.requests.labels("rest").inc()
         params = request.query_params
-        kind = _media(request.headers.get("content-type")) or wire.OCTETS
+        kind = _body_media(request.headers.get("content-type"))
         body = await read_body(request, config.max_body_bytes)
         layout = wire.check_layout(params.get("layout"))
         material = params.get("material")
@@ -264,13 +302,13 @@ def create_app(config: ServiceConfig, core: Core | None = None) -> FastAPI:
     @app.post("/v2/repository/index")
     async def repository_index(request: Request) -> list:
         body = await read_body(request, 1 << 16)
-        only_ready = bool(body) and bool((wire.parse_json(body) or {}).get("ready", False))
+        only_ready = bool(_json_object(body, "repository index request").get("ready", False))
         return [m for m in core.repository_index() if not only_ready or m["state"] == "READY"]
 
     @app.post("/v2/repository/models/{model}/load")
     async def repository_load(model: str, request: Request) -> dict:
         body = await read_body(request, config.max_body_bytes)
-        params = (wire.parse_json(body) or {}).get("parameters") or {} if body else {}
+        params = _json_object(body, "load request").get("parameters") or {}
         files = load_parameters(params)
         loop = asyncio.get_running_loop()
         if files:
@@ -287,6 +325,16 @@ def create_app(config: ServiceConfig, core: Core | None = None) -> FastAPI:
     return app
 
 
+def _json_object(body: bytearray, what: str) -> dict:
+    """An optional JSON object body ({} when empty)."""
+    obj = wire.parse_json(body) if body.strip() else None
+    if obj is None:
+        return {}
+    if not isinstance(obj, dict):
+        raise BadRequest(f"{what} must be a JSON object, got {type(obj).__name__}")
+    return obj
+
+
 def load_parameters(params: Any) -> list[bytes]:
     """The file contents a repository load request carries (`"file:<name>": base64`)."""
     if not isinstance(params, dict):
@@ -296,12 +344,13 @@ def load_parameters(params: Any) -> list[bytes]:
         if not key.startswith("file:"):
             raise BadRequest(f"unknown load parameter {key!r}; send the .mlvq file as "
                              "\"file:NAME.mlvq\": base64, or load NAME.mlvq from the repository")
-        if isinstance(value, str):
-            try:
-                value = base64.b64decode(value, validate=True)
-            except (binascii.Error, ValueError):
-                raise BadRequest(f"load parameter {key!r} is not valid base64") from None
-        files.append(value)
+        if not isinstance(value, str):
+            raise BadRequest(f"load parameter {key!r} must be the file as a base64 string, got "
+                             f"{type(value).__name__}")
+        try:
+            files.append(base64.b64decode(value, validate=True))
+        except (binascii.Error, ValueError):
+            raise BadRequest(f"load parameter {key!r} is not valid base64") from None
     if len(files) > 1:
         raise BadRequest("send one .mlvq file per load request")
     return files

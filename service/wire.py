@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import ast
 import json
+import math
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -40,15 +41,15 @@ class Query:
 
 # -- parameters ---------------------------------------------------------------------------------
 
-def check_quality(quality: str | None) -> str | None:
-    if quality is not None and quality not in PRESETS:
+def check_quality(quality: Any) -> str | None:
+    if quality is not None and (not isinstance(quality, str) or quality not in PRESETS):
         raise BadRequest(f"unknown quality {quality!r} (one of: {', '.join(PRESETS)})")
     return quality
 
 
-def check_layout(layout: str | None) -> str:
-    layout = layout or pm.ANGLES
-    if layout not in pm.LAYOUT_WIDTH:
+def check_layout(layout: Any) -> str:
+    layout = pm.ANGLES if layout is None or layout == "" else layout
+    if not isinstance(layout, str) or layout not in pm.LAYOUT_WIDTH:
         raise BadRequest(f"unknown layout {layout!r} (one of: {', '.join(pm.LAYOUT_WIDTH)})")
     return layout
 
@@ -126,10 +127,14 @@ def coords_from_npy(buf: bytes | bytearray | memoryview, layout: str) -> np.ndar
         descr, fortran, shape = head["descr"], head["fortran_order"], tuple(head["shape"])
     except (ValueError, SyntaxError, KeyError, TypeError, UnicodeDecodeError) as exc:
         raise BadRequest(f".npy header cannot be read: {exc}") from None
+    except (RecursionError, MemoryError):  # the parser's answer to absurd nesting
+        raise BadRequest(".npy header cannot be read: nested too deeply") from None
+    if not all(isinstance(d, int) and not isinstance(d, bool) and d >= 0 for d in shape):
+        raise BadRequest(f".npy shape {list(shape)} must hold non-negative integers")
     width = pm.LAYOUT_WIDTH[layout]
     try:
         dtype = np.dtype(descr)
-    except TypeError:
+    except (TypeError, ValueError, KeyError):
         raise BadRequest(f".npy dtype {descr!r} is not a NumPy dtype") from None
     if dtype != F32:
         raise BadRequest(f".npy dtype is {dtype.str}, expected little-endian float32 (<f4)")
@@ -144,6 +149,44 @@ def coords_from_npy(buf: bytes | bytearray | memoryview, layout: str) -> np.ndar
     return np.frombuffer(data, F32).reshape(shape)
 
 
+def _json_float32(values: Any, what: str) -> np.ndarray:
+    """JSON numbers (lists of any depth) to a float32 array of their shape. Strings, booleans,
+    null and ragged lists are errors naming where; numbers past the float32 range (1e400, a
+    400-digit integer) become +-inf, which validation then reports as not finite."""
+    try:
+        arr = np.array(values)
+    except OverflowError:  # an integer past float64 among floats
+        arr = None
+    except (ValueError, TypeError):
+        raise BadRequest(f"{what} must be lists of equal length holding only numbers") from None
+    if arr is not None and arr.dtype.kind in "iuf":
+        with np.errstate(over="ignore"):
+            return arr.astype(F32)
+    if arr is not None and arr.size == 0:
+        return arr.astype(F32)
+    try:
+        obj = np.array(values, dtype=object)
+    except (ValueError, TypeError):
+        raise BadRequest(f"{what} must be lists of equal length holding only numbers") from None
+    flat = obj.reshape(-1)
+    out = np.empty(flat.shape, np.float64)
+    for k, v in enumerate(flat):
+        if isinstance(v, bool) or not isinstance(v, (int, float)):
+            at = [int(i) for i in np.unravel_index(k, obj.shape)] if obj.ndim else []
+            raise BadRequest(f"{what} must hold only numbers; {what}{at} is {json_text(v)}")
+        try:
+            out[k] = float(v)
+        except OverflowError:
+            out[k] = math.inf if v > 0 else -math.inf
+    with np.errstate(over="ignore"):
+        return out.astype(F32).reshape(obj.shape)
+
+
+def json_text(v: Any) -> str:
+    text = json.dumps(v, default=str)
+    return text if len(text) <= 40 else text[:37] + "..."
+
+
 def _float_rows(values: Any, what: str, width: int) -> np.ndarray:
     """JSON rows of numbers to float32 [N, width], with errors naming the first bad row."""
     if not isinstance(values, list):
@@ -152,12 +195,12 @@ def _float_rows(values: Any, what: str, width: int) -> np.ndarray:
         if not isinstance(row, list) or len(row) != width:
             got = f"{len(row)} values" if isinstance(row, list) else type(row).__name__
             raise BadRequest(f"{what} row {r} has {got}, expected {width} numbers")
-    try:
-        arr = np.array(values, dtype=np.float64).reshape(-1, width)
-    except (ValueError, TypeError):
-        raise BadRequest(f"{what} must hold only numbers") from None
-    with np.errstate(over="ignore"):
-        return arr.astype(F32)
+    arr = _json_float32(values, what)
+    if arr.ndim > 2:  # rows of lists: [[[...], ...], ...]
+        r, c = next((r, c) for r, row in enumerate(values) for c, v in enumerate(row)
+                    if isinstance(v, list))
+        raise BadRequest(f"{what} row {r}, column {c} is a list; each row holds {width} numbers")
+    return arr.reshape(-1, width)
 
 
 def query_from_json(body: bytes | bytearray, layout_param: str | None,
@@ -185,8 +228,10 @@ def query_from_json(body: bytes | bytearray, layout_param: str | None,
 def parse_json(body: bytes | bytearray | memoryview) -> Any:
     try:
         return json.loads(bytes(body))
-    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+    except ValueError as exc:  # JSONDecodeError, UnicodeDecodeError, an over-long integer
         raise BadRequest(f"body is not valid JSON: {exc}") from None
+    except RecursionError:
+        raise BadRequest("body is not valid JSON: lists or objects nested too deeply") from None
 
 
 def npy_header(shape: tuple[int, ...]) -> bytes:
@@ -210,7 +255,7 @@ def split_mask(body: memoryview, mask_length: str | None) -> tuple[np.ndarray | 
     """`Mask-Length: N`: the body's first N bytes are the coverage mask, one byte per row."""
     if mask_length is None:
         return None, body
-    if not mask_length.isdigit() or int(mask_length) > len(body):
+    if not (mask_length.isascii() and mask_length.isdigit()) or int(mask_length) > len(body):
         raise BadRequest(f"Mask-Length {mask_length!r} must be a byte count within the "
                          f"{len(body)}-byte body")
     n = int(mask_length)
@@ -256,7 +301,7 @@ def _tensor_array(name: str, datatype: str, shape: tuple[int, ...], data: Any,
                   raw: bytes | memoryview | None) -> np.ndarray:
     """One input tensor to a NumPy array of its shape, from raw bytes or JSON/contents data."""
     dtype = DATATYPES[datatype]
-    count = int(np.prod(shape)) if shape else 1
+    count = math.prod(shape)  # exact: np.prod wraps around past 2**63
     if raw is not None:
         if len(raw) != count * dtype.itemsize:
             raise BadRequest(f"input {name}: binary data is {len(raw)} bytes; shape {list(shape)} "
@@ -264,13 +309,17 @@ def _tensor_array(name: str, datatype: str, shape: tuple[int, ...], data: Any,
         return np.frombuffer(raw, dtype).reshape(shape)
     if data is None:
         raise BadRequest(f"input {name} has no data (neither \"data\" nor binary_data_size)")
-    try:
-        flat = np.array(data, dtype=np.float64 if datatype == "FP32" else bool).reshape(-1)
-    except (ValueError, TypeError):
-        raise BadRequest(f"input {name}: data must be a (nested) list of {datatype} values") from None
     if datatype == "FP32":
-        with np.errstate(over="ignore"):
-            flat = flat.astype(F32)
+        flat = _json_float32(data, f"input {name} data").reshape(-1)
+    else:
+        try:
+            flat = np.array(data).reshape(-1)
+        except (ValueError, TypeError):
+            raise BadRequest(f"input {name}: data must be a (nested) list of booleans") from None
+        if flat.size and flat.dtype.kind != "b" and not (
+                flat.dtype.kind in "iu" and ((flat == 0) | (flat == 1)).all()):
+            raise BadRequest(f"input {name}: data must be a (nested) list of booleans")
+        flat = flat.astype(bool)
     if flat.size != count:
         raise BadRequest(f"input {name}: data has {flat.size} elements; shape {list(shape)} needs "
                          f"{count}")

@@ -254,3 +254,59 @@ def test_queue_full_in_the_core(sets):
             release.set()
             core.stop()
     asyncio.run(run())
+
+
+def test_a_wrong_sized_answer_is_an_error_not_a_wrong_answer(sets):
+    """An evaluator answering fewer rows than asked: the scatter handed each merged request
+    a slice of the wrong rows (or a short one) instead of an error."""
+    (path_a, set_a), _ = sets
+    core = Core(ServiceConfig(materials=[str(path_a)], backend="numpy", batch_wait_ms=50))
+    ref = Reference(set_a)
+
+    class Short:
+        def __init__(self, inner):
+            self.inner = inner
+
+        def evaluate(self, material, coords, quality, layout):
+            return self.inner.evaluate(material, coords, quality, layout)[1:]
+
+    async def run():
+        await start(core)
+        try:
+            await core.evaluate("first", Query(random_coords(1)))  # resident now
+            lset = core.lookup("first")[1]
+            inner, lset.evaluator = lset.evaluator, Short(lset.evaluator)
+            xs = [random_coords(20, seed=k) for k in range(3)]
+            results = await asyncio.gather(*(core.evaluate("first", Query(x)) for x in xs),
+                                           return_exceptions=True)
+            for res in results:
+                assert isinstance(res, Exception) and "device failed" in str(res), res
+            lset.evaluator = inner
+            ref.check((await core.evaluate("first", Query(xs[0])))[1], "first", xs[0])
+        finally:
+            core.stop()
+    asyncio.run(run())
+
+
+def test_the_device_worker_outlives_a_bug(sets):
+    """An exception outside the evaluate call (here: the statistics, after the answers went
+    out) killed the device thread: every later request waited forever."""
+    (path_a, set_a), _ = sets
+    core = Core(ServiceConfig(materials=[str(path_a)], backend="numpy"))
+    ref = Reference(set_a)
+
+    async def run():
+        await start(core)
+        stats = core.worker.stats
+        try:
+            core.worker.stats = lambda material: 1 / 0
+            await asyncio.wait_for(core.evaluate("first", Query(random_coords(5))), 10)
+            await asyncio.sleep(0.05)
+            core.worker.stats = stats
+            assert core.live
+            x = random_coords(8, seed=3)
+            ref.check((await asyncio.wait_for(core.evaluate("first", Query(x)), 10))[1], "first", x)
+        finally:
+            core.worker.stats = stats
+            core.stop()
+    asyncio.run(run())

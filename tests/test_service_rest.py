@@ -3,12 +3,18 @@ message, and correct answers after each error."""
 
 from __future__ import annotations
 
+import asyncio
 import io
 import json
+import logging
+import socket
+import time
+import tracemalloc
 
 import httpx
 import numpy as np
 import pytest
+from starlette.requests import ClientDisconnect
 
 from mlvq.service.config import ServiceConfig
 from mlvq.service.server import ServerThread
@@ -164,6 +170,32 @@ def test_materials_lists_everything(served):
     (lambda h: h.post("/evaluate?material=first", content=b"\1" * 7 + b"\0" * 24,
                       headers={"Mask-Length": "7"}), 400, ["mask has 7 entries", "(1)"]),
     (lambda h: h.get("/nowhere"), 404, ["no route GET /nowhere"]),
+    # JSON numbers past float range, absurd JSON, wrong depth, non-string parameters
+    (lambda h: _json(h, b'{"material":"first","coords":[[1' + b"0" * 400 + b',0,0,0,0,0]]}'),
+     400, ["row 0, column 0", "inf", "finite"]),
+    (lambda h: _json(h, b'{"material":"first","coords":[[1' + b"0" * 5000 + b',0,0,0,0,0]]}'),
+     400, ["not valid JSON", "digits"]),
+    (lambda h: _json(h, b"[" * 100_000 + b"]" * 100_000), 400, ["nested too deeply"]),
+    (lambda h: h.post("/evaluate", json={"material": "first", "coords": [[[0, 0]] * 6]}), 400,
+     ["row 0, column 0 is a list"]),
+    (lambda h: h.post("/evaluate", json={"material": "first", "coords": [["0.5", 0, 0, 0, 0, 0]]}),
+     400, ["only numbers", "coords[0, 0]", '"0.5"']),
+    (lambda h: h.post("/evaluate", json={"material": "first", "coords": [[True] * 6]}), 400,
+     ["only numbers"]),
+    (lambda h: h.post("/evaluate", json={"material": "first", "coords": [], "layout": {"a": 1}}),
+     400, ["unknown layout"]),
+    (lambda h: h.post("/evaluate", json={"material": "first", "coords": [], "quality": ["x"]}),
+     400, ["unknown quality"]),
+    (lambda h: h.post("/evaluate?material=first", content=b"\0" * 24,
+                      headers={"Mask-Length": "\u00b2".encode("latin-1")}), 400,
+     ["Mask-Length", "byte count"]),
+    (lambda h: h.post("/evaluate?material=first", content=_npy_header("(1.0, 6)") + b"\0" * 24,
+                      headers={"Content-Type": "application/x-npy"}), 400,
+     [".npy shape [1.0, 6]", "integers"]),
+    # a body type the route does not read is refused, not taken for float32 rows
+    (lambda h: h.post("/evaluate?material=first", content=b"\0" * 24,
+                      headers={"Content-Type": "text/plain"}), 415,
+     ["text/plain", "application/octet-stream"]),
 ])
 def test_errors_are_clear_and_harmless(served, send, status, words):
     _, http, ref = served
@@ -179,6 +211,15 @@ def _with(x: np.ndarray, row: int, col: int, value: float) -> np.ndarray:
     x = x.copy()
     x[row, col] = value
     return x
+
+
+def _json(http, body: bytes):
+    return http.post("/evaluate", content=body, headers={"Content-Type": "application/json"})
+
+
+def _npy_header(shape: str) -> bytes:
+    head = ("{'descr': '<f4', 'fortran_order': False, 'shape': %s, }" % shape).encode()
+    return b"\x93NUMPY\x01\x00" + len(head).to_bytes(2, "little") + head
 
 
 def _npy(arr: np.ndarray) -> bytes:
@@ -214,3 +255,94 @@ def test_json_error_bodies_are_json(served):
     r = http.post("/evaluate?material=first", content=b"\0" * 5)
     assert r.headers["content-type"].startswith("application/json")
     assert json.loads(r.content)["error"]
+
+
+def test_unnamed_body_type_is_float32_rows(served):
+    _, http, ref = served
+    x = random_coords(4, seed=12)
+    r = http.post("/evaluate?material=first", content=x.tobytes())  # no Content-Type
+    ref.check(rgb_of(r), "first", x)
+
+
+def test_a_bug_answers_500_json_and_keeps_the_connection(served, monkeypatch):
+    """Starlette's Exception handler re-raises after answering and uvicorn then drops the
+    keep-alive connection: the client's next request on it failed."""
+    from mlvq.service import wire
+
+    server, http, ref = served
+
+    def broken(*args, **kwargs):
+        raise RuntimeError("a bug")
+    monkeypatch.setattr(wire, "coords_from_octets", broken)
+    x = random_coords(3)
+    request = (b"POST /evaluate?material=first HTTP/1.1\r\nHost: x\r\nContent-Length: %d\r\n"
+               b"\r\n" % x.nbytes) + x.tobytes()
+    with socket.create_connection(_host_port(server)) as sock:
+        sock.settimeout(10)
+        sock.sendall(request)
+        first = _read_response(sock)
+        assert first.startswith(b"HTTP/1.1 500") and b"RuntimeError: a bug" in first, first
+        monkeypatch.undo()
+        sock.sendall(request)  # the same connection
+        second = _read_response(sock)
+    assert second.startswith(b"HTTP/1.1 200"), second
+    ref.check(np.frombuffer(second[-x.shape[0] * 12:], np.float32).reshape(-1, 3), "first", x)
+    assert_still_serving(http, ref)
+
+
+def _host_port(server) -> tuple[str, int]:
+    host, port = server.url.removeprefix("http://").split(":")
+    return host, int(port)
+
+
+def _read_response(sock) -> bytes:
+    data = b""
+    while b"\r\n\r\n" not in data:
+        chunk = sock.recv(65536)
+        if not chunk:
+            return data
+        data += chunk
+    head, _, body = data.partition(b"\r\n\r\n")
+    length = int(next(line.split(b":")[1] for line in head.split(b"\r\n")
+                      if line.lower().startswith(b"content-length:")))
+    while len(body) < length:
+        chunk = sock.recv(65536)
+        if not chunk:
+            break
+        body += chunk
+    return head + b"\r\n\r\n" + body
+
+
+def test_client_gone_mid_body_is_no_error(served, caplog):
+    server, http, ref = served
+    with socket.create_connection(_host_port(server)) as sock:
+        sock.sendall(b"POST /evaluate?material=first HTTP/1.1\r\nHost: x\r\n"
+                     b"Content-Length: 1000\r\n\r\n" + b"\0" * 10)
+        time.sleep(0.1)
+    time.sleep(0.3)
+    assert not [r for r in caplog.records if r.levelno >= logging.ERROR], caplog.text
+    assert_still_serving(http, ref)
+
+
+def test_content_length_reserves_no_memory():
+    """A client announcing a body at the limit and sending 10 bytes held `limit` bytes of the
+    server's memory for as long as it kept the connection open."""
+    from mlvq.service.rest import ClientGone, read_body
+
+    limit = 256 << 20
+
+    class Stalling:
+        headers = {"content-length": str(limit)}
+
+        async def stream(self):
+            yield b"\0" * 10
+            raise ClientDisconnect()
+
+    tracemalloc.start()
+    try:
+        with pytest.raises(ClientGone):
+            asyncio.run(read_body(Stalling(), limit))
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    assert peak < limit // 16, peak

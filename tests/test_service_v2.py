@@ -116,6 +116,16 @@ def test_infer_with_mask(served):
     ({"inputs": [{"name": "COORDS", "datatype": "FP32", "shape": [1, 6], "data": [0] * 6}],
       "parameters": {"quality": "best"}}, 400, ["unknown quality 'best'"]),
     ({"no_inputs": []}, 400, ["\"inputs\" list"]),
+    # a shape whose element count wraps around int64 (np.prod gave 0: a reshape crash, 500)
+    ({"inputs": [{"name": "COORDS", "datatype": "FP32", "shape": [2 ** 62, 8], "data": []}]}, 400,
+     ["data has 0 elements", str(2 ** 65)]),
+    ({"inputs": [{"name": "COORDS", "datatype": "FP32", "shape": [1, 6],
+                  "data": [10 ** 400, 0, 0, 0, 0, 0]}]}, 400, ["row 0, column 0", "finite"]),
+    ({"inputs": [{"name": "COORDS", "datatype": "FP32", "shape": [1, 6],
+                  "data": ["0.5", 0, 0, 0, 0, 0]}]}, 400, ["only numbers"]),
+    ({"inputs": [{"name": "COORDS", "datatype": "FP32", "shape": [1, 6], "data": [0] * 6},
+                 {"name": "MASK", "datatype": "BOOL", "shape": [1], "data": ["false"]}]}, 400,
+     ["MASK", "booleans"]),
 ])
 def test_v2_errors(served, body, status, words):
     _, http, ref = served
@@ -161,6 +171,41 @@ def test_repository_load_unload(served):
     assert http.post("/v2/repository/models/extra/unload").status_code == 200
     assert infer_json(http, "rmat", x).status_code == 404
     assert http.post("/v2/repository/models/extra/unload").status_code == 404
+
+
+@pytest.mark.parametrize("path, body, words", [
+    ("/v2/repository/index", [1], ["must be a JSON object"]),
+    ("/v2/repository/models/x/load", [1], ["must be a JSON object"]),
+    ("/v2/repository/models/x/load", {"parameters": {"file:x.mlvq": 5}}, ["base64 string", "int"]),
+    ("/v2/repository/models/x/load", {"parameters": {"file:x.mlvq": {}}}, ["base64 string"]),
+])
+def test_repository_bodies_are_checked(served, path, body, words):
+    _, http, _ = served
+    r = http.post(path, json=body)
+    assert r.status_code == 400, r.text
+    for word in words:
+        assert word in r.json()["error"], (word, r.json())
+
+
+def test_grpc_shape_past_int64(served):
+    server, _, _ = served
+    from mlvq.service import open_inference_pb2 as pb
+    request = pb.ModelInferRequest(model_name="first", inputs=[pb.ModelInferRequest.InferInputTensor(
+        name="COORDS", datatype="FP32", shape=[2 ** 62, 8])], raw_input_contents=[b""])
+    with grpc.insecure_channel(server.grpc_target) as channel:
+        call = channel.unary_unary("/inference.GRPCInferenceService/ModelInfer",
+                                   request_serializer=pb.ModelInferRequest.SerializeToString,
+                                   response_deserializer=pb.ModelInferResponse.FromString)
+        with pytest.raises(grpc.RpcError) as err:
+            call(request, timeout=10)
+        assert err.value.code() == grpc.StatusCode.INVALID_ARGUMENT, err.value.details()
+        assert "binary data is 0 bytes" in err.value.details()
+        request.raw_input_contents[0] = b"\0" * 20  # not 24: the size disagrees with the shape
+        request.inputs[0].shape[:] = [1, 6]
+        with pytest.raises(grpc.RpcError) as err:
+            call(request, timeout=10)
+        assert err.value.code() == grpc.StatusCode.INVALID_ARGUMENT
+        assert "20 bytes" in err.value.details() and "needs 24" in err.value.details()
 
 
 def test_repository_upload_is_validated(served, tmp_path):
