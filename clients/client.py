@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import asyncio
 import logging
+import math
 import random
 import threading
 import time
@@ -101,17 +102,22 @@ class _Base:
     def _delay(self, attempt: int, response: httpx.Response | None) -> float:
         if response is not None and "retry-after" in response.headers:
             try:
-                return min(float(response.headers["retry-after"]), self.max_backoff_s)
+                delay = float(response.headers["retry-after"])
             except ValueError:
-                pass
+                delay = math.nan
+            if 0 <= delay:  # a date, a negative or NaN value: back off as if none was sent
+                return min(delay, self.max_backoff_s)
         base = min(self.max_backoff_s, self.backoff_s * 2 ** attempt)
         return base * random.uniform(0.5, 1.0)  # jitter keeps retrying clients apart
 
     @staticmethod
     def _error(response: httpx.Response) -> EvaluateError:
         try:
-            message = response.json().get("error", response.text)
+            body = response.json()
         except ValueError:
+            body = None
+        message = body.get("error") if isinstance(body, dict) else None
+        if not isinstance(message, str):
             message = response.text or response.reason_phrase
         return EvaluateError(response.status_code, message)
 

@@ -163,3 +163,20 @@ def test_command_line(served, tmp_path):
                            "--out", str(tmp_path / "out.npy")],
                           capture_output=True, text=True, timeout=60)
     assert proc.returncode == 1 and "unknown material 'ghost'" in proc.stderr
+
+
+def test_odd_error_bodies_and_retry_after():
+    """A proxy's error body that is JSON but not an object, and a Retry-After that is negative
+    or not a number: the client raised AttributeError / ValueError from time.sleep instead of
+    an EvaluateError or a retry."""
+    answers = [httpx.Response(503, headers={"Retry-After": "-3"}, json=["busy"]),
+               httpx.Response(503, headers={"Retry-After": "nan"}, text="busy"),
+               httpx.Response(502, json="bad gateway")]
+
+    def farm(request: httpx.Request) -> httpx.Response:
+        return answers.pop(0)
+    with Client("http://a", transport=httpx.MockTransport(farm), retries=2,
+                backoff_s=0.001) as client:
+        with pytest.raises(EvaluateError, match="HTTP 502: \"bad gateway\"") as info:
+            client.evaluate("first", random_coords(3))
+    assert info.value.status == 502 and not answers
