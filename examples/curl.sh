@@ -21,7 +21,7 @@ curl -s "$URL/evaluate?material=$MATERIAL" -H 'Content-Type: application/x-npy' 
   --data-binary @/tmp/coords.npy -o /tmp/rgb.npy
 
 # Errors are JSON naming what and where
-curl -s "$URL/evaluate?material=$MATERIAL" --data-binary 'twenty-five bytes of junk'
+curl -s "$URL/evaluate?material=$MATERIAL" -H 'Content-Type: application/octet-stream' --data-binary 'twenty-five bytes of junk'
 echo
 
 # The Open Inference Protocol (KServe v2), JSON tensors
