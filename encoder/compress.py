@@ -1,0 +1,379 @@
+"""The MLVQ compressor (Havran, Filip, Myszkowski 2010): a BTF on the grid -> a `MaterialSet`.
+
+Insertion runs top-down, level by level, as in the paper: every texel's 4D function is looked up
+in P4 up to scale; if no entry is similar enough it becomes a new entry and is split into its
+phi_v slices, which are looked up in P3, and so on. From the 2D level down, luminance (P2, P1)
+and chrominance (I2, I1, C) are separate. Similarity is SSIM on vectors normalized to unit RMS
+(luminance and RGB levels, which reuse an entry with a scale) or RMS distance (chrominance,
+reused as is). Each level is searched in chunks with one matrix product against the codebook;
+the vectors of a chunk that match nothing are clustered greedily (each leader takes every
+unassigned vector within the threshold) and the leaders become entries.
+
+Then the tree is built bottom-up: every entry's stored row refers to the entries its parts were
+assigned to, with least-squares scales against the *reconstructed* parts, so the file decodes to
+the best the chosen entries allow and errors do not compound through the levels.
+
+Scales and colour: the decode multiplies s6 s4 s3 into the whole RGB. For `yuv` the chroma
+(u', v') is scale-free. For `ycbcr` the chroma is linear in RGB, so a 2D slice stores its
+chroma divided by the slice's luminance scale, like its luminance.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+from tqdm import tqdm
+
+from mlvq.encoder.btf import BTF
+from mlvq.kernels.colour import from_rgb, to_rgb
+from mlvq.materialset import Grid, Material, MaterialSet
+
+log = logging.getLogger(__name__)
+
+ZERO = -1            # assignment of an all-zero vector: any entry with scale 0
+TINY = 1e-12         # RMS below this is a zero vector
+SSIM_C1, SSIM_C2 = 1e-4, 9e-4   # SSIM's stabilizers for unit-RMS data, K1 = 0.01, K2 = 0.03
+DEFAULT_GRID = Grid(n_phi=12, n_theta=7, n_alpha=11, n_beta=11, beta_spacing="angle")
+
+
+@dataclass(frozen=True)
+class Thresholds:
+    """Per-level tolerances: 1 - SSIM for the scaled levels, RMS distance for chrominance."""
+
+    p4: float
+    p3: float
+    p2: float
+    p1: float
+    chroma: float
+
+    @classmethod
+    def from_quality(cls, quality: float, color_model: str) -> "Thresholds":
+        """One knob: quality 0 (coarse, small) to 1 (near lossless)."""
+        if not 0 <= quality <= 1:
+            raise ValueError(f"quality must be in [0, 1], got {quality}")
+        eps = 10.0 ** (-1.5 - 2.5 * quality)
+        # The lower levels get looser tolerances: their entries are many and short, and the
+        # least-squares scales of the levels above absorb part of their error. Chroma is in the
+        # model's units: ycbcr chroma relative to unit luminance; u'v' steps of ~0.004 are
+        # just noticeable.
+        low = min(0.05, 5 * eps)
+        chroma = np.sqrt(low) * (0.3 if color_model == "ycbcr" else 0.05)
+        return cls(p4=eps, p3=eps, p2=low, p1=low, chroma=float(chroma))
+
+
+@dataclass
+class Settings:
+    grid: Grid = DEFAULT_GRID
+    color_model: str = "ycbcr"
+    thresholds: Thresholds = field(default_factory=lambda: Thresholds.from_quality(0.6, "ycbcr"))
+    chunk: int = 1024
+    progress: bool = False
+
+
+# -- one codebook level ---------------------------------------------------------------------
+
+class _Level:
+    """The search side of one codebook: representative vectors (unit RMS for scaled levels)."""
+
+    def __init__(self, name: str, dim: int, scaled: bool, tolerance: float):
+        self.name, self.dim, self.scaled = name, dim, scaled
+        self.tolerance = tolerance
+        self.vectors = np.zeros((0, dim), np.float32)
+        self.recon = np.zeros((0, dim), np.float32)   # what each entry decodes to (unscaled)
+
+    @property
+    def size(self) -> int:
+        return len(self.vectors)
+
+    def _score(self, x: np.ndarray, e: np.ndarray, dot: np.ndarray) -> np.ndarray:
+        """Similarity from the vectors and their dot products (all pairs, or row by row when
+        x and e are aligned); a pair is similar when the score >= self.accept."""
+        pairs = dot.ndim == 1
+        if not self.scaled:  # minus the mean squared distance
+            ex, ee = np.square(x).sum(1), np.square(e).sum(1)
+            return -((ex + ee if pairs else ex[:, None] + ee[None]) - 2 * dot) / self.dim
+        mx, me = x.mean(1), e.mean(1)
+        if not pairs:
+            mx, me = mx[:, None], me[None]
+        vx, ve = 1 - mx * mx, 1 - me * me       # unit RMS: variance = 1 - mean^2
+        cov = dot / self.dim - mx * me
+        return ((2 * mx * me + SSIM_C1) / (mx * mx + me * me + SSIM_C1)
+                * (2 * cov + SSIM_C2) / (vx + ve + SSIM_C2))
+
+    @property
+    def accept(self) -> float:
+        return 1 - self.tolerance if self.scaled else -self.tolerance ** 2
+
+    def normalize(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(vectors to search with, nonzero mask)."""
+        if not self.scaled:
+            return x, np.ones(len(x), bool)
+        rms = np.sqrt(np.mean(np.square(x, dtype=np.float64), axis=1))
+        nonzero = rms > TINY
+        out = np.zeros_like(x)
+        out[nonzero] = x[nonzero] / rms[nonzero, None].astype(np.float32)
+        return out, nonzero
+
+    def assign(self, x: np.ndarray, chunk: int, progress: bool) -> tuple[np.ndarray, np.ndarray]:
+        """Entry of every row of x (ZERO for zero rows) and the rows that became new entries."""
+        x = np.ascontiguousarray(x, np.float32)
+        xn, nonzero = self.normalize(x)
+        entry = np.full(len(x), ZERO, np.int64)
+        rows_all = np.flatnonzero(nonzero)
+        leaders: list[int] = []
+        accept = self.accept
+        chunks = range(0, len(rows_all), chunk)
+        for start in tqdm(chunks, desc=f"{self.name:>3}", unit="chunk", disable=not progress,
+                          leave=False):
+            rows = rows_all[start:start + chunk]
+            xs = xn[rows]
+            if self.tolerance <= 0:
+                entry[rows] = self.size + np.arange(len(rows))
+                self.vectors = np.concatenate([self.vectors, xs])
+                leaders.extend(rows.tolist())
+                continue
+            if self.size:
+                best, ok = self._best(xs, chunk)
+                entry[rows[ok]] = best[ok]
+                rows, xs = rows[~ok], xs[~ok]
+            if not len(rows):
+                continue
+            sim = self._score(xs, xs, xs @ xs.T) >= accept
+            owner = np.full(len(rows), -1, np.int64)
+            new_here: list[int] = []
+            for i in range(len(rows)):
+                if owner[i] >= 0:
+                    continue
+                members = sim[i] & (owner < 0)
+                members[i] = True          # a vector always matches itself, rounding aside
+                owner[members] = self.size + len(new_here)
+                new_here.append(i)
+            entry[rows] = owner
+            self.vectors = np.concatenate([self.vectors, xs[new_here]])
+            leaders.extend(rows[new_here].tolist())
+        return entry, np.array(leaders, np.int64)
+
+    def _best(self, xs: np.ndarray, chunk: int) -> tuple[np.ndarray, np.ndarray]:
+        """Nearest entry of each row (largest dot product for unit-RMS vectors, which is the
+        smallest error after the least-squares scale; nearest in distance for chrominance),
+        then the acceptance test on that pair only: one matrix product per block."""
+        best = np.zeros(len(xs), np.int64)
+        key = np.full(len(xs), -np.inf, np.float32)
+        block = max(1, (1 << 24) // max(len(xs), 1))   # about 64 MB of products at a time
+        for s in range(0, self.size, block):
+            e = self.vectors[s:s + block]
+            dot = xs @ e.T
+            if not self.scaled:
+                dot -= 0.5 * np.square(e).sum(1)[None]
+            k = np.argmax(dot, axis=1)
+            v = dot[np.arange(len(xs)), k]
+            better = v > key
+            best[better], key[better] = k[better] + s, v[better]
+        e = self.vectors[best]
+        score = self._score(xs, e, np.einsum("ij,ij->i", xs, e))
+        return best, score >= self.accept
+
+    def add_recon(self, recon: np.ndarray) -> None:
+        """Store what the new entries decode to, and search with that from now on."""
+        self.recon = np.concatenate([self.recon, recon.astype(np.float32)])
+        if self.scaled:
+            self.vectors = self.normalize(self.recon)[0]
+        else:
+            self.vectors = self.recon.copy()
+
+    def gather(self, entry: np.ndarray) -> np.ndarray:
+        """Reconstructions for entries (zeros for ZERO)."""
+        out = np.zeros((len(entry), self.dim), np.float32)
+        ok = entry != ZERO
+        out[ok] = self.recon[entry[ok]]
+        return out
+
+
+def _ls_scale(target: np.ndarray, recon: np.ndarray) -> np.ndarray:
+    """Per-row least-squares scale of recon onto target (0 where recon is zero)."""
+    t, r = target.astype(np.float64), recon.astype(np.float64)
+    rr = np.einsum("ij,ij->i", r, r)
+    tr = np.einsum("ij,ij->i", t, r)
+    return np.where(rr > 0, tr / np.where(rr > 0, rr, 1), 0.0).astype(np.float32)
+
+
+def _index(entry: np.ndarray) -> np.ndarray:
+    return np.where(entry == ZERO, 0, entry).astype(np.uint32)
+
+
+# -- the whole tree -------------------------------------------------------------------------
+
+class Compressor:
+    """Shared codebooks; `add` inserts one material's grid values, `build` makes the set."""
+
+    def __init__(self, settings: Settings):
+        self.s = settings
+        g, th = settings.grid, settings.thresholds
+        p, q, a, b = g.n_phi, g.n_theta, g.n_alpha, g.n_beta
+        self.p4 = _Level("P4", p * q * a * b * 3, True, th.p4)
+        self.p3 = _Level("P3", q * a * b * 3, True, th.p3)
+        self.p2 = _Level("P2", a * b, True, th.p2)
+        self.p1 = _Level("P1", b, True, th.p1)
+        self.i2 = _Level("I2", a * b * 2, False, th.chroma)
+        self.i1 = _Level("I1", b * 2, False, th.chroma)
+        self.c = _Level("C", 2, False, th.chroma)
+        self.rows: dict[str, list[np.ndarray]] = {k: [] for k in (
+            "p4_index", "p4_scale", "p3_index", "p3_scale", "p2_index", "p2_scale", "p1", "i2",
+            "i1", "c")}
+        self.m_of: dict[tuple[int, int], int] = {}
+        self.m_rgb = np.zeros((0, a * b * 3), np.float32)
+        self.materials: dict[str, Material] = {}
+        self.stats: dict[str, dict] = {}
+
+    def add(self, name: str, values: np.ndarray, width: int, height: int,
+            rgb_scale: float = 1.0) -> dict:
+        """values: float32 [height*width, n_phi, n_theta, n_alpha, n_beta, 3], linear RGB
+        already divided by rgb_scale."""
+        g, chunk, prog = self.s.grid, self.s.chunk, self.s.progress
+        p, q, a, b = g.n_phi, g.n_theta, g.n_alpha, g.n_beta
+        t0 = time.perf_counter()
+        x4 = np.ascontiguousarray(values, np.float32).reshape(height * width, -1)
+        # top-down: search, and split what matches nothing into the next level down
+        e4, new4 = self.p4.assign(x4, chunk, prog)
+        x3 = self.p4.normalize(x4[new4])[0].reshape(len(new4) * p, -1)
+        e3, new3 = self.p3.assign(x3, chunk, prog)
+        x2 = self.p3.normalize(x3[new3])[0].reshape(len(new3) * q, a * b, 3)
+        ycc = from_rgb(self.s.color_model, x2)
+        lum = ycc[..., 0].astype(np.float32)
+        chroma = ycc[..., 1:]
+        if self.s.color_model == "ycbcr":  # chroma scales with the slice, like luminance
+            s_lum = np.sqrt(np.mean(np.square(ycc[..., 0]), axis=1))
+            chroma = np.where(s_lum[:, None, None] > TINY,
+                              chroma / np.maximum(s_lum, TINY)[:, None, None], 0.0)
+        chroma = chroma.astype(np.float32).reshape(len(x2), -1)
+        e2, new2 = self.p2.assign(lum, chunk, prog)
+        ei2, newi2 = self.i2.assign(chroma, chunk, prog)
+        x1 = self.p2.normalize(lum[new2])[0].reshape(len(new2) * a, b)
+        e1, new1 = self.p1.assign(x1, chunk, prog)
+        xi1 = chroma[newi2].reshape(len(newi2) * a, b * 2)
+        ei1, newi1 = self.i1.assign(xi1, chunk, prog)
+        xc = xi1[newi1].reshape(-1, 2)
+        ec, newc = self.c.assign(xc, chunk, prog)
+
+        # bottom-up: rows of the new entries, scales fitted to what the parts decode to
+        self._append("c", xc[newc])
+        self.c.add_recon(xc[newc])
+        self._append("i1", _index(ec).reshape(len(newi1), b))
+        self.i1.add_recon(self.c.gather(ec).reshape(len(newi1), b * 2))
+        self._append("i2", _index(ei1).reshape(len(newi2), a))
+        self.i2.add_recon(self.i1.gather(ei1).reshape(len(newi2), a * b * 2))
+        p1_rows = self.p1.normalize(x1[new1])[0]
+        self._append("p1", p1_rows)
+        self.p1.add_recon(p1_rows)
+        r1 = self.p1.gather(e1)
+        s2 = _ls_scale(x1, r1)
+        self._append("p2_index", _index(e1).reshape(len(new2), a))
+        self._append("p2_scale", s2.reshape(len(new2), a))
+        self.p2.add_recon((s2[:, None] * r1).reshape(len(new2), a * b))
+        m = self._m_entries(e2, ei2)
+        r2 = self._m_gather(m).reshape(len(x2), -1)
+        s3 = _ls_scale(x2.reshape(len(x2), -1), r2)
+        self._append("p3_index", _index(m).reshape(len(new3), q))
+        self._append("p3_scale", s3.reshape(len(new3), q))
+        self.p3.add_recon((s3[:, None] * r2).reshape(len(new3), -1))
+        r3 = self.p3.gather(e3)
+        s4 = _ls_scale(x3, r3)
+        self._append("p4_index", _index(e3).reshape(len(new4), p))
+        self._append("p4_scale", s4.reshape(len(new4), p))
+        self.p4.add_recon((s4[:, None] * r3).reshape(len(new4), -1))
+        s6 = _ls_scale(x4, self.p4.gather(e4))
+        self.materials[name] = Material(name, _index(e4).reshape(height, width),
+                                        s6.reshape(height, width), float(rgb_scale))
+        seconds = time.perf_counter() - t0
+        stats = {"texels": height * width, "seconds": round(seconds, 3),
+                 "us_per_texel": round(1e6 * seconds / (height * width), 1),
+                 "new_entries": {"P4": len(new4), "P3": len(new3), "P2": len(new2),
+                                 "P1": len(new1), "I2": len(newi2), "I1": len(newi1),
+                                 "C": len(newc)}}
+        self.stats[name] = stats
+        log.info("compressed %s: %d texels in %.1f s, new entries %s", name, height * width,
+                 seconds, stats["new_entries"])
+        return stats
+
+    def _append(self, key: str, rows: np.ndarray) -> None:
+        self.rows[key].append(rows)
+
+    def _m_entries(self, e2: np.ndarray, ei2: np.ndarray) -> np.ndarray:
+        """m entry of every 2D slice (ZERO for black ones); new pairs get their RGB decode."""
+        out = np.full(len(e2), ZERO, np.int64)
+        fresh: list[tuple[int, int]] = []
+        for k, pair in enumerate(zip(e2.tolist(), ei2.tolist())):
+            if pair[0] == ZERO:
+                continue
+            idx = self.m_of.get(pair)
+            if idx is None:
+                idx = self.m_of[pair] = len(self.m_of)
+                fresh.append(pair)
+            out[k] = idx
+        if fresh:
+            lum = self.p2.recon[[l for l, _ in fresh]].astype(np.float64)
+            ch = self.i2.recon[[c for _, c in fresh]].reshape(len(fresh), -1, 2).astype(np.float64)
+            rgb = np.maximum(to_rgb(self.s.color_model, lum, ch[..., 0], ch[..., 1]), 0)
+            self.m_rgb = np.concatenate([self.m_rgb, rgb.reshape(len(fresh), -1).astype(np.float32)])
+        return out
+
+    def _m_gather(self, m: np.ndarray) -> np.ndarray:
+        out = np.zeros((len(m), self.m_rgb.shape[1]), np.float32)
+        ok = m != ZERO
+        out[ok] = self.m_rgb[m[ok]]
+        return out
+
+    def build(self, info: dict | None = None) -> MaterialSet:
+        g = self.s.grid
+        widths = {"p4_index": (g.n_phi, np.uint32), "p4_scale": (g.n_phi, np.float32),
+                  "p3_index": (g.n_theta, np.uint32), "p3_scale": (g.n_theta, np.float32),
+                  "p2_index": (g.n_alpha, np.uint32), "p2_scale": (g.n_alpha, np.float32),
+                  "p1": (g.n_beta, np.float32), "i2": (g.n_alpha, np.uint32),
+                  "i1": (g.n_beta, np.uint32), "c": (2, np.float32)}
+        arrays = {}
+        for key, (cols, dtype) in widths.items():
+            parts = [r.reshape(-1, cols) for r in self.rows[key]]
+            arr = np.concatenate(parts).astype(dtype) if parts else np.zeros((0, cols), dtype)
+            # a level nothing refers to still needs a row (a file of black texels)
+            arrays[key] = arr if len(arr) else np.zeros((1, cols), dtype)
+        pairs = sorted(self.m_of.items(), key=lambda kv: kv[1])
+        m = np.array([k for k, _ in pairs], np.uint32).reshape(-1, 2)
+        arrays["m"] = m if len(m) else np.zeros((1, 2), np.uint32)
+        head = {"encoder": {"thresholds": asdict(self.s.thresholds), "chunk": self.s.chunk},
+                "materials_info": self.stats}
+        head.update(info or {})
+        mset = MaterialSet(color_model=self.s.color_model, grid=g, materials=dict(self.materials),
+                           info=head, **arrays)
+        mset.validate()
+        return mset
+
+
+def default_color_model(btfs: list[BTF]) -> str:
+    """`yuv` when any source is HDR (u'v' is scale-free), else `ycbcr`."""
+    return "yuv" if any(b.hdr for b in btfs) else "ycbcr"
+
+
+def rgb_scale_for(values: np.ndarray) -> float:
+    """A power of two near the peak, so P6 scales stay near 1 for any exposure."""
+    peak = float(np.max(values)) if values.size else 0.0
+    return float(2.0 ** np.round(np.log2(peak))) if peak > 0 else 1.0
+
+
+def compress_btfs(btfs: dict[str, BTF], settings: Settings, info: dict | None = None) -> MaterialSet:
+    """Resample each BTF onto the grid and insert it into one shared set of codebooks."""
+    from mlvq.encoder.resample import resample
+
+    comp = Compressor(settings)
+    sources = {}
+    for name, btf in btfs.items():
+        values = resample(btf, settings.grid)
+        scale = rgb_scale_for(values)
+        comp.add(name, values / np.float32(scale), btf.width, btf.height, scale)
+        sources[name] = {"source": btf.info.get("source", btf.name), "hdr": btf.hdr,
+                         "directions": btf.n_directions, "source_bytes": btf.source_bytes()}
+    head = {"sources": sources}
+    head.update(info or {})
+    return comp.build(head)
