@@ -1,0 +1,224 @@
+"""`mlvq synth`, `mlvq compress` and `mlvq metrics`: the encoder's command line."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from mlvq.encoder.btf import BTF, product_sampling, ring_directions, save_npz
+from mlvq.encoder.compress import DEFAULT_GRID, Settings, Thresholds, compress_btfs, \
+    default_color_model
+from mlvq.errors import InvalidInput
+from mlvq.materialset import COLOR_MODELS, MATERIAL_NAME, Grid, MaterialSet
+
+log = logging.getLogger(__name__)
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    p = subparsers.add_parser("synth", help="generate a synthetic BTF (image folder, .npz or .btf)",
+                              description="Generate a tileable synthetic BTF. OUT is an image "
+                              "folder (tlXXX_plXXX_tvXXX_pvXXX.png/.exr), an .npz array file "
+                              "or a UBO2014 BDIF .btf file, chosen by its suffix.")
+    p.add_argument("out", type=Path, help="output folder, or FILE.npz, or FILE.btf")
+    from mlvq.encoder.synth import KINDS
+    p.add_argument("--kind", choices=KINDS, default="bumps")
+    p.add_argument("--size", type=int, default=32, help="texels per side (default 32)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--hdr", action="store_true", help="linear half floats (EXR) instead of 8-bit sRGB")
+    p.add_argument("--directions", type=Path,
+                   help="text or .npy file of directions in degrees: rows (theta, phi) used for "
+                   "both light and view (all pairs), or rows (tl, pl, tv, pv); default: the Bonn "
+                   "81 x 81 set")
+    p.add_argument("--depth", type=float, default=0.04, help="height-field depth in tile widths")
+    p.add_argument("--exposure", type=float, default=1.0)
+    p.add_argument("--per-view", action="store_true", help="one subfolder per view direction")
+    p.add_argument("--format", choices=("png", "jpg", "exr"),
+                   help="image type of a folder (default png, exr with --hdr)")
+    p.set_defaults(func=cmd_synth)
+
+    c = subparsers.add_parser("compress", help="compress BTFs into one .mlvq file",
+                              description="Resample BTFs onto the MLVQ grid and compress them "
+                              "into one set of shared codebooks (Havran et al. 2010).")
+    c.add_argument("input", nargs="?", type=Path,
+                   help="a BTF: image folder, UBO2014 BDIF .btf or .npz (material named after it)")
+    c.add_argument("-o", "--output", type=Path, required=True, help="the .mlvq file to write")
+    c.add_argument("-m", "--material", action="append", default=[], metavar="NAME=PATH",
+                   help="a further material (repeatable); all share the codebooks")
+    add_encoder_options(c)
+    c.add_argument("--crop", metavar="WxH", help="use only the top-left W x H texels")
+    c.add_argument("--metrics", action="store_true",
+                   help="decode at the measured directions and store the errors in the header")
+    c.add_argument("--no-progress", action="store_true", help="no progress bars")
+    c.set_defaults(func=cmd_compress)
+
+    m = subparsers.add_parser("metrics", help="error of a .mlvq against its source BTFs",
+                              description="Decode each material at its source's measured "
+                              "directions: RMSE, PSNR and CIE Delta E 2000.")
+    m.add_argument("file", type=Path, help="the .mlvq file")
+    m.add_argument("-m", "--material", action="append", default=[], required=True,
+                   metavar="NAME=PATH", help="material and its source BTF (repeatable)")
+    m.add_argument("--samples", type=int, default=400_000,
+                   help="texel x direction pairs per material (a seeded subset); 0 = all")
+    m.add_argument("--quality", default="standard", help="decode preset (default standard)")
+    m.add_argument("--json", type=Path, help="also write the numbers as JSON")
+    m.set_defaults(func=cmd_metrics)
+
+
+def add_encoder_options(c: argparse.ArgumentParser) -> None:
+    c.add_argument("--quality", type=float, default=0.5,
+                   help="0 (smallest) to 1 (near lossless); sets every threshold (default 0.5)")
+    for level, what in (("p4", "1 - SSIM for P4 (per texel)"), ("p3", "1 - SSIM for P3 (phi_v slices)"),
+                        ("p2", "1 - SSIM for P2 (luminance alpha x beta)"),
+                        ("p1", "1 - SSIM for P1 (luminance beta rows)"),
+                        ("chroma", "RMS chroma distance for I2, I1 and C")):
+        c.add_argument(f"--eps-{level}", type=float, help=f"{what}; overrides --quality")
+    c.add_argument("--color-model", choices=COLOR_MODELS,
+                   help="default: ycbcr for 8-bit sources, yuv if any source is HDR")
+    c.add_argument("--grid", default=",".join(str(v) for v in (
+        DEFAULT_GRID.n_phi, DEFAULT_GRID.n_theta, DEFAULT_GRID.n_alpha, DEFAULT_GRID.n_beta)),
+        help="n_phi,n_theta,n_alpha,n_beta (default %(default)s)")
+    c.add_argument("--beta-spacing", choices=("angle", "sine"), default="angle")
+
+
+def settings_from(args: argparse.Namespace, btfs: list[BTF]) -> Settings:
+    try:
+        n = [int(v) for v in args.grid.split(",")]
+        grid = Grid(*n, beta_spacing=args.beta_spacing)
+    except (TypeError, ValueError):
+        raise InvalidInput(f"--grid wants four integers n_phi,n_theta,n_alpha,n_beta, "
+                           f"got {args.grid!r}") from None
+    if grid.n_phi < 1 or min(grid.n_theta, grid.n_alpha, grid.n_beta) < 2:
+        raise InvalidInput(f"--grid {args.grid}: n_phi >= 1 and the others >= 2")
+    model = args.color_model or default_color_model(btfs)
+    th = Thresholds.from_quality(args.quality, model)
+    overrides = {k: getattr(args, f"eps_{k}") for k in ("p4", "p3", "p2", "p1", "chroma")}
+    th = Thresholds(**{k: (v if v is not None else getattr(th, k)) for k, v in overrides.items()})
+    return Settings(grid=grid, color_model=model, thresholds=th,
+                    progress=not getattr(args, "no_progress", True) and sys.stderr.isatty())
+
+
+def _parse_materials(specs: list[str]) -> list[tuple[str, Path]]:
+    out = []
+    for spec in specs:
+        name, sep, path = spec.partition("=")
+        if not sep or not MATERIAL_NAME.fullmatch(name) or not path:
+            raise InvalidInput(f"-m {spec!r}: want NAME=PATH with NAME matching [A-Za-z0-9._-]{{1,64}}")
+        out.append((name, Path(path)))
+    return out
+
+
+def _crop(spec: str | None) -> tuple[int, int] | None:
+    if not spec:
+        return None
+    try:
+        w, h = (int(v) for v in spec.lower().split("x"))
+    except ValueError:
+        raise InvalidInput(f"--crop wants WxH, got {spec!r}") from None
+    return w, h
+
+
+def _load_all(pairs: list[tuple[str, Path]], crop: tuple[int, int] | None = None) -> dict[str, BTF]:
+    from mlvq.encoder.readers import load_btf
+
+    btfs: dict[str, BTF] = {}
+    for name, path in pairs:
+        if name in btfs:
+            raise InvalidInput(f"material {name!r} is given twice")
+        btfs[name] = load_btf(path, crop, name)
+    return btfs
+
+
+def cmd_compress(args: argparse.Namespace) -> int:
+    pairs = _parse_materials(args.material)
+    if args.input is not None:
+        stem = args.input.stem if args.input.suffix else args.input.name
+        name = "".join(ch if MATERIAL_NAME.fullmatch(ch) else "_" for ch in stem)[:64] or "material"
+        pairs.insert(0, (name, args.input))
+    if not pairs:
+        raise InvalidInput("nothing to compress: give IN and/or -m NAME=PATH")
+    btfs = _load_all(pairs, _crop(args.crop))
+    settings = settings_from(args, list(btfs.values()))
+    t0 = time.perf_counter()
+    mset = compress_btfs(btfs, settings, {"command": "mlvq compress"})
+    seconds = time.perf_counter() - t0
+    if args.metrics:
+        from mlvq.encoder.metrics import material_errors
+
+        mset.info["errors"] = {n: material_errors(mset, n, b) for n, b in btfs.items()}
+    args.output.parent.mkdir(parents=True, exist_ok=True)
+    mset.write(args.output)
+    size = args.output.stat().st_size
+    source = sum(b.source_bytes() for b in btfs.values())
+    texels = sum(b.width * b.height for b in btfs.values())
+    print(f"wrote {args.output}: {len(btfs)} material(s), {size} bytes, ratio 1:{source / size:.0f} "
+          f"against {source} source bytes, {seconds:.1f} s ({1e6 * seconds / texels:.0f} us/texel)")
+    for name, err in mset.info.get("errors", {}).items():
+        print(f"  {name}: PSNR {err['psnr_db']:.2f} dB, RMSE {err['rmse']:.4g}, "
+              f"Delta E 2000 mean {err['delta_e2000_mean']:.2f}")
+    return 0
+
+
+def _directions(path: Path | None) -> tuple[np.ndarray, np.ndarray]:
+    if path is None:
+        return product_sampling(ring_directions(), ring_directions())
+    try:
+        rows = np.load(path) if path.suffix == ".npy" else np.loadtxt(path, ndmin=2)
+    except (OSError, ValueError) as exc:
+        raise InvalidInput(f"{path}: cannot read directions: {exc}") from None
+    rows = np.radians(np.asarray(rows, np.float64))
+    if rows.ndim != 2 or rows.shape[1] not in (2, 4):
+        raise InvalidInput(f"{path}: directions need 2 columns (theta phi) or 4 (tl pl tv pv), "
+                           f"got shape {list(rows.shape)}")
+    if rows.shape[1] == 2:
+        return product_sampling(rows, rows)
+    return rows[:, :2], rows[:, 2:]
+
+
+def cmd_synth(args: argparse.Namespace) -> int:
+    from mlvq.encoder.folders import write_folder
+    from mlvq.encoder.synth import synthesize
+    from mlvq.encoder.ubo2014 import write_bdif
+
+    light, view = _directions(args.directions)
+    btf = synthesize(args.kind, args.size, args.seed, hdr=args.hdr, light=light, view=view,
+                     depth=args.depth, exposure=args.exposure)
+    suffix = args.out.suffix.lower()
+    if suffix == ".npz":
+        save_npz(btf, args.out)
+    elif suffix == ".btf":
+        if not args.hdr:
+            raise InvalidInput("a BDIF .btf holds half floats: use --hdr")
+        write_bdif(btf, args.out)
+    else:
+        fmt = args.format or ("exr" if args.hdr else "png")
+        if (fmt == "exr") != args.hdr:
+            raise InvalidInput(f"--format {fmt} does not fit {'HDR' if args.hdr else 'LDR'} data "
+                               "(exr is for --hdr, png/jpg for 8-bit)")
+        write_folder(btf, args.out, "." + fmt, args.per_view)
+    print(f"wrote {args.out}: {args.kind}, {args.size}x{args.size} texels, "
+          f"{btf.n_directions} direction pairs, {'HDR' if args.hdr else 'LDR'}, seed {args.seed}")
+    return 0
+
+
+def cmd_metrics(args: argparse.Namespace) -> int:
+    from mlvq.encoder.metrics import material_errors
+
+    mset = MaterialSet.read(args.file)
+    btfs = _load_all(_parse_materials(args.material))
+    out = {}
+    print(f"{'material':<20} {'samples':>9} {'RMSE':>10} {'PSNR dB':>8} {'dE00 mean':>9} {'dE00 p95':>9}")
+    for name, btf in btfs.items():
+        mset.material(name)
+        e = material_errors(mset, name, btf, args.samples or None, args.quality)
+        out[name] = e
+        print(f"{name:<20} {e['samples']:>9} {e['rmse']:>10.4g} {e['psnr_db']:>8.2f} "
+              f"{e['delta_e2000_mean']:>9.2f} {e['delta_e2000_p95']:>9.2f}")
+    if args.json:
+        args.json.write_text(json.dumps(out, indent=1))
+    return 0
