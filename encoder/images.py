@@ -67,4 +67,5 @@ def write_image(path: Path, rgb: np.ndarray) -> None:
         raise InvalidInput(f"{path}: unsupported image type (use one of {', '.join(SUFFIXES)})")
     from PIL import Image
 
-    Image.fromarray(linear_to_srgb8(rgb)).save(path, quality=95)
+    options = {"quality": 95, "subsampling": 0} if suffix != ".png" else {}  # JPEG: 4:4:4
+    Image.fromarray(linear_to_srgb8(rgb)).save(path, **options)
