@@ -1,0 +1,179 @@
+"""Resampling and the MLVQ compressor: the tree decodes (through the reference decoder) to
+what was encoded, round trips stay under stated error bounds, the output passes the reader."""
+
+from __future__ import annotations
+
+import argparse
+import io
+
+import numpy as np
+import pytest
+
+from mlvq.encoder import cli
+from mlvq.encoder.btf import BTF, product_sampling, ring_directions
+from mlvq.encoder.compress import Compressor, Settings, Thresholds, compress_btfs
+from mlvq.encoder.metrics import delta_e2000, material_errors
+from mlvq.encoder.resample import grid_axes, grid_lights
+from mlvq.encoder.synth import synthesize
+from mlvq.kernels.reference import ReferenceEvaluator
+from mlvq.materialset import Grid, MaterialSet
+
+LOSSLESS = Thresholds(0, 0, 0, 0, 0)
+GRID = Grid(n_phi=12, n_theta=7, n_alpha=11, n_beta=11)
+
+
+def grid_coords(grid: Grid, w: int, h: int) -> tuple[np.ndarray, np.ndarray]:
+    """Angles-layout rows at every texel centre x grid point, and a mask of the rows whose
+    (alpha, beta) is well defined (|beta| < pi/2)."""
+    ax, lights = grid_axes(grid), grid_lights(grid)
+    t, p, q, a, b = np.meshgrid(np.arange(w * h), np.arange(grid.n_phi), np.arange(grid.n_theta),
+                                np.arange(grid.n_alpha), np.arange(grid.n_beta), indexing="ij")
+    u, v = (t % w + 0.5) / w, (t // w + 0.5) / h
+    li = lights[p, a, b]
+    coords = np.stack([u, v, li[..., 0], li[..., 1], ax["theta"][q], ax["phi"][p]], -1)
+    ok = np.abs(ax["beta"][b]) < np.pi / 2 - 1e-6
+    return coords.reshape(-1, 6).astype(np.float32), ok.reshape(-1)
+
+
+@pytest.mark.parametrize("model", ["ycbcr", "yuv"])
+def test_lossless_tree_decodes_the_grid_values(model):
+    grid = Grid(n_phi=4, n_theta=3, n_alpha=5, n_beta=5)
+    rng = np.random.default_rng(1)
+    w, h = 3, 2
+    values = rng.uniform(0.05, 1.0, (w * h, 4, 3, 5, 5, 3)).astype(np.float32)
+    values[0, 1] = 0  # a black phi slice: scale 0
+    comp = Compressor(Settings(grid=grid, color_model=model, thresholds=LOSSLESS))
+    comp.add("m", values, w, h)
+    mset = MaterialSet.read(_bytes(comp.build()))
+    coords, ok = grid_coords(grid, w, h)
+    got = ReferenceEvaluator(mset).evaluate("m", coords)
+    np.testing.assert_allclose(got[ok], values.reshape(-1, 3)[ok], rtol=2e-4, atol=1e-6)
+
+
+def _bytes(mset: MaterialSet) -> bytes:
+    buf = io.BytesIO()
+    mset.write(buf)
+    return buf.getvalue()
+
+
+def smooth_btf(size: int = 4) -> BTF:
+    """A BTF smooth in every direction: diffuse texels, a broad lobe around the mirror."""
+    light, view = product_sampling(ring_directions(), ring_directions())
+    rng = np.random.default_rng(0)
+    albedo = rng.uniform(0.2, 0.8, (size, size, 3))
+    wi = np.stack([np.sin(light[:, 0]) * np.cos(light[:, 1]), np.sin(light[:, 0]) * np.sin(light[:, 1]),
+                   np.cos(light[:, 0])], 1)
+    wv = np.stack([np.sin(view[:, 0]) * np.cos(view[:, 1]), np.sin(view[:, 0]) * np.sin(view[:, 1]),
+                   np.cos(view[:, 0])], 1)
+    mirror = wi * [-1, -1, 1]
+    lobe = np.clip((mirror * wv).sum(1), 0, 1) ** 2
+    shade = (wi[:, 2] * (0.7 + 0.3 * wv[:, 2]))[:, None, None, None]
+    images = shade * albedo[None] + 0.2 * lobe[:, None, None, None]
+    return BTF(images.astype(np.float32), light, view, hdr=True, name="smooth")
+
+
+def test_resample_round_trip_reproduces_a_smooth_btf():
+    btf = smooth_btf()
+    mset = compress_btfs({"s": btf}, Settings(grid=Grid(24, 7, 13, 13), color_model="yuv",
+                                              thresholds=LOSSLESS))
+    err = material_errors(mset, "s", btf, max_samples=None)
+    assert err["rel_rmse"] < 0.04, err   # measured 0.031 (Bonn set, 24x7x13x13 grid)
+
+
+# bound on the relative RMSE against the source, per quality: the resampling floor of this
+# material (~0.11 on 8x8 weave) plus what the thresholds allow
+BOUNDS = {0.0: 0.40, 0.5: 0.17, 1.0: 0.13}
+
+
+@pytest.fixture(scope="module")
+def weave() -> BTF:
+    return synthesize("weave", 8, 5)
+
+
+@pytest.mark.parametrize("quality", sorted(BOUNDS))
+def test_round_trip_error_per_quality(weave, quality):
+    th = Thresholds.from_quality(quality, "ycbcr")
+    mset = compress_btfs({"w": weave}, Settings(grid=GRID, color_model="ycbcr", thresholds=th))
+    back = MaterialSet.read(_bytes(mset))       # passes the reader's validation
+    err = material_errors(back, "w", weave, max_samples=100_000)
+    assert err["rel_rmse"] < BOUNDS[quality], err
+
+
+def test_quality_trades_size_for_error(weave):
+    sizes, errs = [], []
+    for q in (0.0, 0.5, 1.0):
+        mset = compress_btfs({"w": weave}, Settings(grid=GRID, color_model="ycbcr",
+                                                    thresholds=Thresholds.from_quality(q, "ycbcr")))
+        sizes.append(mset.nbytes)
+        errs.append(material_errors(mset, "w", weave, max_samples=50_000)["rmse"])
+    assert sizes[0] < sizes[1] < sizes[2]
+    assert errs[0] > errs[2]
+
+
+def test_hdr_yuv_round_trip():
+    btf = synthesize("bumps", 8, 2, hdr=True, exposure=4.0)
+    mset = compress_btfs({"b": btf}, Settings(grid=GRID, color_model="yuv",
+                                              thresholds=Thresholds.from_quality(0.5, "yuv")))
+    assert mset.color_model == "yuv" and mset.materials["b"].rgb_scale > 1
+    err = material_errors(mset, "b", btf, max_samples=100_000)
+    # the lossless-tree floor here is 0.31 (sharp HDR highlights between the 15-degree samples)
+    assert err["rel_rmse"] < 0.36 and err["delta_e2000_mean"] < 3, err
+
+
+def test_shared_codebooks_for_several_materials(weave):
+    other = synthesize("weave", 8, 6)
+    th = Thresholds.from_quality(0.3, "ycbcr")
+    settings = Settings(grid=GRID, color_model="ycbcr", thresholds=th)
+    both = compress_btfs({"a": weave, "b": other}, settings)
+    alone = [compress_btfs({"a": weave}, settings), compress_btfs({"b": other}, settings)]
+    assert set(both.materials) == {"a", "b"}
+    assert both.p1.shape[0] < sum(m.p1.shape[0] for m in alone)
+    for name, btf in (("a", weave), ("b", other)):
+        assert material_errors(both, name, btf, 50_000)["rel_rmse"] < 0.25
+
+
+def test_compression_is_deterministic(weave):
+    s = Settings(grid=GRID, color_model="ycbcr", thresholds=Thresholds.from_quality(0.5, "ycbcr"))
+    a, b = compress_btfs({"w": weave}, s), compress_btfs({"w": weave}, s)
+    for name in ("p4_index", "p3_scale", "p2_index", "p1", "i1", "c"):
+        np.testing.assert_array_equal(a.codebook(name), b.codebook(name))
+    np.testing.assert_array_equal(a.materials["w"].p6_scale, b.materials["w"].p6_scale)
+
+
+def test_delta_e2000_reference_pairs():
+    # pairs from Sharma, Wu and Dalal's table of CIEDE2000 test data
+    lab1 = np.array([[50, 2.6772, -79.7751], [50, 3.1571, -77.2803], [50, 2.5, 0], [60.2574, -34.0099, 36.2677]])
+    lab2 = np.array([[50, 0, -82.7485], [50, 0, -82.7485], [73, 25, -18], [60.4626, -34.1751, 39.4387]])
+    np.testing.assert_allclose(delta_e2000(lab1, lab2), [2.0425, 2.8615, 27.1492, 1.2644], atol=1e-4)
+
+
+def test_cli_synth_then_compress(tmp_path):
+    parser = argparse.ArgumentParser()
+    cli.register(parser.add_subparsers())
+    src = tmp_path / "w.npz"
+    args = parser.parse_args(["synth", str(src), "--kind", "tiles", "--size", "6", "--seed", "2"])
+    assert args.func(args) == 0
+    folder = tmp_path / "folder"
+    args = parser.parse_args(["synth", str(folder), "--size", "4", "--per-view"])
+    assert args.func(args) == 0
+    out = tmp_path / "o.mlvq"
+    args = parser.parse_args(["compress", str(src), "-o", str(out), "-m", f"f={folder}",
+                              "--quality", "0.3", "--eps-p1", "0.02", "--grid", "8,5,9,9",
+                              "--metrics", "--no-progress"])
+    assert args.func(args) == 0
+    mset = MaterialSet.read(out)
+    assert set(mset.materials) == {"w", "f"} and mset.grid == Grid(8, 5, 9, 9)
+    assert mset.info["encoder"]["thresholds"]["p1"] == 0.02
+    assert mset.info["errors"]["w"]["psnr_db"] > 15
+    args = parser.parse_args(["metrics", str(out), "-m", f"w={src}", "--samples", "1000"])
+    assert args.func(args) == 0
+
+
+def test_default_material_ships_and_decodes():
+    from importlib.resources import files
+
+    mset = MaterialSet.read(files("mlvq").joinpath("data/default.mlvq").read_bytes())
+    assert "default" in mset.materials
+    rgb = ReferenceEvaluator(mset, np.float32).evaluate(
+        "default", np.array([[0.3, 0.6, 0.4, 1.0, 0.2, 2.0]], np.float32))
+    assert np.isfinite(rgb).all() and rgb.max() > 0
