@@ -97,6 +97,13 @@ def alpha_beta(a: np.ndarray, b: np.ndarray, c: np.ndarray):
     return alpha, beta, sin_beta
 
 
+def scale_exactly(w: np.ndarray, n: np.ndarray) -> np.ndarray:
+    """Rows of w scaled by the power of two that brings their norm n near 1 (exact, unlike w / n;
+    keeps the products below from overflowing or underflowing)."""
+    _, e = np.frexp(np.where(np.isfinite(n) & (n > 0), n, 1))
+    return np.ldexp(w, -e[:, None])
+
+
 def norm3(w: np.ndarray) -> np.ndarray:
     """|w| of rows [N, 3] without overflow or underflow for huge or tiny vectors."""
     return np.hypot(np.hypot(w[:, 0], w[:, 1]), w[:, 2])
@@ -130,16 +137,18 @@ def onion_from_coords(coords: np.ndarray, layout: str = ANGLES, dtype=np.float64
         valid &= (ni > 0) & (nv > 0)
         eps = np.asarray(HORIZON_EPS, dtype)
         visible = valid & (wi[:, 2] >= -eps * ni) & (wv[:, 2] >= -eps * nv)
+        wi, wv = scale_exactly(wi, ni), scale_exactly(wv, nv)
+        nv = norm3(wv)
+        # rho * a and rho * b (rho = |wv.xy|): products of float32 values are exact in float64,
+        # so alpha's sign next to the onion's pole is the exact one (the kernel uses fma for it)
         rho = np.hypot(wv[:, 0], wv[:, 1])
         pole = rho <= np.asarray(POLE_EPS, dtype) * nv
-        safe_rho = np.where(pole, np.ones((), dtype), rho)
-        cos_pv = np.where(pole, np.ones((), dtype), wv[:, 0] / safe_rho)
-        sin_pv = np.where(pole, zero, wv[:, 1] / safe_rho)
+        one = np.ones((), dtype)
         tv = np.minimum(np.arctan2(rho, np.maximum(wv[:, 2], zero)), half_pi)
-        a = wi[:, 0] * cos_pv + wi[:, 1] * sin_pv
-        b = wi[:, 1] * cos_pv - wi[:, 0] * sin_pv
-        c = np.maximum(wi[:, 2], zero)
-        phi_v = reduce_angle(sin_pv, cos_pv)
+        a = np.where(pole, wi[:, 0], wi[:, 0] * wv[:, 0] + wi[:, 1] * wv[:, 1])
+        b = np.where(pole, wi[:, 1], wi[:, 1] * wv[:, 0] - wi[:, 0] * wv[:, 1])
+        c = np.maximum(wi[:, 2], zero) * np.where(pole, one, rho)
+        phi_v = np.where(pole, zero, reduce_angle(wv[:, 1], wv[:, 0]))
     alpha, beta, sin_beta = alpha_beta(a, b, c)
     return Onion(u, v, phi_v, tv, alpha, beta, sin_beta, valid, visible)
 

@@ -79,8 +79,6 @@ def test_vectors_layout_hard_classes(case):
     name, mset, kernel, ref = case
     mat = mset.materials["first"]
     for label, coords in hard_coords(mset.grid, mat.width, mat.height, n=100).items():
-        if "beta at" in label:  # alpha's sign there rests on a dot product's rounding
-            continue
         vectors = to_vectors(coords)
         assert_matches_reference(kernel.evaluate("first", vectors, "standard", "vectors"),
                                  ref.evaluate("first", vectors, "standard", "vectors"),

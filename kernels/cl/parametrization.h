@@ -44,25 +44,57 @@ inline void alpha_beta(floatV a, floatV b, floatV c, onion_t *q)
 
 #if LAYOUT_VECTORS
 #define ROW_WIDTH 8
-/* (u, v, wi.xyz, wv.xyz); vectors need not be unit length. x[k] holds column k of VW rows. */
+/* a0 * b0 + a1 * b1 with one rounding at the end (exact products by fma, TwoSum of the two):
+ * accurate relative to itself under cancellation, so its sign is right next to zero. */
+inline floatV dot2(floatV a0, floatV b0, floatV a1, floatV b1)
+{
+    const floatV p = a0 * b0, q = a1 * b1;
+    const floatV s = p + q;
+    const floatV back = s - p;
+    const floatV err = (p - (s - back)) + (q - back);
+    return s + (fma(a0, b0, -p) + fma(a1, b1, -q) + err);
+}
+
+/* w scaled by the power of two that brings |w| = n near 1: exact, unlike w / n. */
+inline void scale_exactly(floatV *x, floatV *y, floatV *z, floatV n)
+{
+    const intV e = ilogb(select(n, (floatV)(1.0f), (n == 0.0f) | !isfinite(n)));
+    *x = ldexp(*x, -e);
+    *y = ldexp(*y, -e);
+    *z = ldexp(*z, -e);
+}
+
+/* (u, v, wi.xyz, wv.xyz); vectors need not be unit length. x[k] holds column k of VW rows.
+ * a = wi.e and b = wi.e_perp are formed as rho * a and rho * b (rho = |wv.xy|) by dot2 on
+ * exactly rescaled vectors, so alpha's sign next to the onion's pole (beta = +-pi/2, where it
+ * flips between -pi/2 and +pi/2) is the exact one, as in the angles layout. */
 inline void load_query(const floatV *x, onion_t *q)
 {
-    const floatV ni = hypot(hypot(x[2], x[3]), x[4]);
-    const floatV nv = hypot(hypot(x[5], x[6]), x[7]);
+    floatV ix = x[2], iy = x[3], iz = x[4], vx = x[5], vy = x[6], vz = x[7];
+    const floatV ni = hypot(hypot(ix, iy), iz);
+    const floatV nv = hypot(hypot(vx, vy), vz);
     q->valid = isfinite(x[0]) & isfinite(x[1]) & isfinite(ni) & isfinite(nv) & (ni > 0.0f) & (nv > 0.0f);
-    q->visible = q->valid & (x[4] >= -HORIZON_EPS * ni) & (x[7] >= -HORIZON_EPS * nv);
+    q->visible = q->valid & (iz >= -HORIZON_EPS * ni) & (vz >= -HORIZON_EPS * nv);
     q->u = x[0];
     q->v = x[1];
-    const floatV rho = hypot(x[5], x[6]);
-    const intV pole = rho <= POLE_EPS * nv;
-    const floatV safe_rho = select(rho, (floatV)(1.0f), pole);
-    const floatV cos_pv = select(x[5] / safe_rho, (floatV)(1.0f), pole);
-    const floatV sin_pv = select(x[6] / safe_rho, (floatV)(0.0f), pole);
-    q->theta_v = fmin(atan2(rho, fmax(x[7], 0.0f)), MLVQ_HALF_PI_F);
-    q->phi_v = atan2(sin_pv, cos_pv);
-    const floatV inv = 1.0f / select(ni, (floatV)(1.0f), ni == 0.0f);
-    const floatV wx = x[2] * inv, wy = x[3] * inv, wz = x[4] * inv;
-    alpha_beta(wx * cos_pv + wy * sin_pv, wy * cos_pv - wx * sin_pv, fmax(wz, 0.0f), q);
+    scale_exactly(&ix, &iy, &iz, ni);
+    scale_exactly(&vx, &vy, &vz, nv);
+    const floatV rho = hypot(vx, vy);
+    const intV pole = rho <= POLE_EPS * hypot(rho, vz);
+    q->theta_v = fmin(atan2(rho, fmax(vz, 0.0f)), MLVQ_HALF_PI_F);
+    q->phi_v = select(atan2(vy, vx), (floatV)(0.0f), pole);
+    /* at the pole e = (1, 0): rho * a = wi.x, rho * b = wi.y with rho taken as 1 */
+    const floatV ra = select(dot2(ix, vx, iy, vy), ix, pole);
+    const floatV rb = select(dot2(iy, vx, -ix, vy), iy, pole);
+    const floatV rc = fmax(iz, 0.0f) * select(rho, (floatV)(1.0f), pole);
+    const floatV h = hypot(ra, rc);
+    q->alpha = atan2(-ra, rc);
+#if BETA_SINE
+    const floatV norm = hypot(h, rb);
+    q->beta_axis = select((floatV)(0.0f), rb / norm, norm > 0.0f);
+#else
+    q->beta_axis = atan2(rb, h);
+#endif
 }
 #else
 #define ROW_WIDTH 6
