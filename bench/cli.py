@@ -1,4 +1,4 @@
-"""`mlvq bench kernel|service|rd`: each benchmark module adds its own subcommand."""
+"""`mlvq bench kernel|accuracy|service|rd`: each benchmark module adds its own subcommand."""
 
 from __future__ import annotations
 
@@ -15,11 +15,5 @@ def register(sub: argparse._SubParsersAction) -> None:
                                    "(the NumPy reference, a measured machine limit, the raw kernel).")
     bench = p.add_subparsers(dest="benchmark", metavar="BENCHMARK")
     for name in BENCH_MODULES:
-        try:
-            module = importlib.import_module(name)
-        except ModuleNotFoundError as exc:  # TODO(core): remove once every benchmark has landed
-            if exc.name != name:
-                raise
-            continue
-        module.register_bench(bench)
+        importlib.import_module(name).register_bench(bench)
     p.set_defaults(func=lambda args: p.print_help() or 2)

@@ -5,7 +5,7 @@
     client                mlvq.clients.cli
     render                mlvq.clients.render
     synth, compress, ...  mlvq.encoder.cli
-    bench kernel|service|rd   mlvq.bench.cli
+    bench ...             mlvq.bench.cli
 """
 
 from __future__ import annotations
@@ -30,12 +30,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("-v", "--verbose", action="count", default=0, help="more log output")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name in SUBCOMMAND_MODULES:
-        try:
-            module = importlib.import_module(name)
-        except ModuleNotFoundError as exc:  # TODO(core): remove once every part has landed
-            logging.getLogger(__name__).debug("skipping %s: %s", name, exc)
-            continue
-        module.register(sub)
+        importlib.import_module(name).register(sub)
     return parser
 
 
