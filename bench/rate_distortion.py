@@ -5,7 +5,8 @@ over `.mlvq` file bytes), error at the measured directions (RMSE, PSNR, Delta E 
 compression time per texel. The baseline, in the same run, is a truncated SVD of the BTF matrix
 [texels, directions x RGB] (the factorized form UBO2014 distributes) with as many components as
 fit in the same bytes (float32 factors, like the `.mlvq` arrays). "floor" is the lossless MLVQ
-tree: the error of resampling onto the grid and interpolating back, which no threshold removes.
+tree (on an 8x8 crop): the error of resampling onto the grid and interpolating back, which no
+threshold removes.
 
     python -m mlvq.bench.rate_distortion [--size 32] [--json rd.json] [--plot rd.png]
 """
@@ -58,6 +59,19 @@ def svd_baseline(btf: BTF, budget: int, samples: tuple[np.ndarray, np.ndarray]) 
     return out
 
 
+def _floor(btf: BTF, grid, model: str, samples: int, side: int = 8) -> dict:
+    """Error of the lossless tree (no sharing) on the top-left side x side texels: the error is
+    per texel, so a crop measures it at a fraction of the cost of the whole lossless file."""
+    crop = btf.crop(min(side, btf.width), min(side, btf.height))
+    values = resample(crop, grid)
+    scale = rgb_scale_for(values)
+    comp = Compressor(Settings(grid=grid, color_model=model, thresholds=Thresholds(0, 0, 0, 0, 0)))
+    comp.add(btf.name, values / np.float32(scale), crop.width, crop.height, scale)
+    err = material_errors(comp.build(), btf.name, crop, samples)
+    return {"material": btf.name, "hdr": btf.hdr, "setting": "floor", "texels": crop.width * crop.height,
+            "mlvq": err}
+
+
 def run(size: int = 32, qualities=QUALITIES, materials=MATERIALS, samples: int = SAMPLES) -> dict:
     grid = DEFAULT_GRID
     rows = []
@@ -70,9 +84,9 @@ def run(size: int = 32, qualities=QUALITIES, materials=MATERIALS, samples: int =
         scale = rgb_scale_for(values)
         values /= np.float32(scale)
         pairs = sample_pairs(btf, samples)
-        runs = [("floor", Thresholds(0, 0, 0, 0, 0))]
-        runs += [(f"q={q:g}", Thresholds.from_quality(q, model)) for q in qualities]
-        for label, th in runs:
+        rows.append(_floor(btf, grid, model, samples))
+        for q in qualities:
+            label, th = f"q={q:g}", Thresholds.from_quality(q, model)
             t1 = time.perf_counter()
             comp = Compressor(Settings(grid=grid, color_model=model, thresholds=th))
             comp.add(name, values, btf.width, btf.height, scale)
@@ -85,8 +99,7 @@ def run(size: int = 32, qualities=QUALITIES, materials=MATERIALS, samples: int =
                    "ratio": btf.source_bytes() / size_bytes, "mlvq": err,
                    "seconds": seconds, "us_per_texel": 1e6 * seconds / (size * size),
                    "entries": comp.stats[name]["new_entries"]}
-            if label != "floor":
-                row["svd"] = svd_baseline(btf, size_bytes, pairs)
+            row["svd"] = svd_baseline(btf, size_bytes, pairs)
             rows.append(row)
             log.info("%s %s: ratio %.0f, PSNR %.2f", name, label, row["ratio"], err["psnr_db"])
     return {"texels_per_side": size, "grid": grid.to_json(), "samples": samples, "rows": rows}
@@ -100,6 +113,10 @@ def print_table(result: dict) -> None:
         svd = r.get("svd")
         tail = f"{svd['components']:>5} {svd['psnr_db']:>6.2f} {svd['delta_e2000_mean']:>5.2f}" \
             if svd else f"{'':>5} {'':>6} {'':>5}"
+        if r["setting"] == "floor":
+            print(f"{r['material']:<10} {'floor':<7} {'lossless tree':>16} {r['mlvq']['psnr_db']:>6.2f} "
+                  f"{r['mlvq']['delta_e2000_mean']:>5.2f}")
+            continue
         print(f"{r['material']:<10} {r['setting']:<7} {r['mlvq_bytes']:>8} "
               f"{'1:%.0f' % r['ratio']:>7} {r['mlvq']['psnr_db']:>6.2f} "
               f"{r['mlvq']['delta_e2000_mean']:>5.2f} {r['us_per_texel']:>7.0f} | {tail}")
