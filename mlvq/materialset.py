@@ -178,13 +178,16 @@ class MaterialSet:
         """Validate, then write the ZIP archive (deflated by default)."""
         self.validate()
         mode = zipfile.ZIP_DEFLATED if compress else zipfile.ZIP_STORED
+        members = {"header.json": json.dumps(self.header(), indent=1).encode("utf-8")}
+        members.update({f"{name}.npy": _npy_bytes(self.codebook(name)) for name in CODEBOOK_NAMES})
+        for mat in self.materials.values():
+            members[f"materials/{mat.name}/p6_index.npy"] = _npy_bytes(mat.p6_index)
+            members[f"materials/{mat.name}/p6_scale.npy"] = _npy_bytes(mat.p6_scale)
         with zipfile.ZipFile(path, "w", compression=mode) as zf:
-            zf.writestr("header.json", json.dumps(self.header(), indent=1))
-            for name in CODEBOOK_NAMES:
-                zf.writestr(f"{name}.npy", _npy_bytes(self.codebook(name)))
-            for mat in self.materials.values():
-                zf.writestr(f"materials/{mat.name}/p6_index.npy", _npy_bytes(mat.p6_index))
-                zf.writestr(f"materials/{mat.name}/p6_scale.npy", _npy_bytes(mat.p6_scale))
+            for name, data in members.items():
+                # a fixed timestamp: the same set always writes the same bytes
+                zf.writestr(zipfile.ZipInfo(name, date_time=(1980, 1, 1, 0, 0, 0)), data,
+                            compress_type=mode)
 
     @classmethod
     def read(cls, path: str | Path | BinaryIO) -> "MaterialSet":

@@ -713,3 +713,14 @@ def test_write_requires_a_material(tmp_path):
     mset.materials.clear()
     with pytest.raises(MLVQFormatError, match="material"):
         mset.write(tmp_path / "none.mlvq")
+
+
+def test_write_is_byte_for_byte_deterministic(tmp_path):
+    """The same set always writes the same bytes (fixed member timestamps), so regenerated
+    files such as the embedded default material compare equal."""
+    import time
+    first, second = tmp_path / "a.mlvq", tmp_path / "b.mlvq"
+    random_material_set(3).write(first)
+    time.sleep(2.1)  # ZIP timestamps have a two-second resolution
+    random_material_set(3).write(second)
+    assert first.read_bytes() == second.read_bytes()
