@@ -61,7 +61,7 @@ def kernel_rate(path: Path, material: str, backend: str, device: str | None,
     options = {"dtype": np.float32} if backend == "numpy" else {"device": device}
     ev = make_evaluator(mset, backend, **options)
     x = random_coords(rows, seed=1)
-    ev.evaluate(material, x[:1000])
+    ev.evaluate(material, x)  # warm-up at full size: builds, grows buffers, faults pages in
     times = []
     for _ in range(repeats):
         t0 = time.perf_counter()
