@@ -14,13 +14,13 @@ reference, for every preset and both layouts.
 from __future__ import annotations
 
 import argparse
-import json
 import time
 from importlib import resources
 from pathlib import Path
 
 import numpy as np
 
+from mlvq.bench.report import run_standalone, write_json
 from mlvq.kernels import PRESETS, ReferenceEvaluator
 from mlvq.kernels.opencl import Device, OpenCLEvaluator
 from mlvq.materialset import MaterialSet
@@ -116,9 +116,7 @@ def main(args: argparse.Namespace) -> int:
         raise FileNotFoundError(f"{path}: no such material file (pass --material FILE.mlvq)")
     result = run(path, args.rows, args.device)
     print_tables(result)
-    args.json.parent.mkdir(parents=True, exist_ok=True)
-    args.json.write_text(json.dumps(result, indent=1))
-    print(f"wrote {args.json}")
+    write_json(result, args.json)
     return 0
 
 
@@ -129,6 +127,4 @@ def register_bench(sub: argparse._SubParsersAction) -> None:
 
 
 if __name__ == "__main__":
-    parser = argparse.ArgumentParser(prog="python -m mlvq.bench.accuracy", description=__doc__)
-    add_arguments(parser)
-    raise SystemExit(main(parser.parse_args()))
+    run_standalone("python -m mlvq.bench.accuracy", __doc__, add_arguments, main)

@@ -23,6 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
+from mlvq.bench.report import run_standalone, write_json
 from mlvq.kernels import PRESETS, ReferenceEvaluator
 from mlvq.kernels.opencl import CL_DIR, Device, OpenCLEvaluator
 from mlvq.materialset import Grid
@@ -198,9 +199,7 @@ def main(args: argparse.Namespace) -> int:
     result = run(args.batches, args.presets, args.patterns, args.codebook_mb, args.repeats,
                  args.device, previous)
     print_table(result)
-    args.json.parent.mkdir(parents=True, exist_ok=True)
-    args.json.write_text(json.dumps(result, indent=1))
-    print(f"wrote {args.json}")
+    write_json(result, args.json)
     return 0
 
 
@@ -211,6 +210,4 @@ def register_bench(sub: argparse._SubParsersAction) -> None:
 
 
 if __name__ == "__main__":
-    parser = argparse.ArgumentParser(prog="python -m mlvq.bench.kernel", description=__doc__)
-    add_arguments(parser)
-    raise SystemExit(main(parser.parse_args()))
+    run_standalone("python -m mlvq.bench.kernel", __doc__, add_arguments, main)
