@@ -80,8 +80,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         if f.name == "materials":
             raw = os.environ.get(env)
             default = [p for p in raw.split(os.pathsep) if p] if raw else []
-            parser.add_argument("--material", dest="materials", action="append", metavar="FILE",
-                                default=None, help=helptext + f" (paths joined by '{os.pathsep}')")
+            # `--material a.mlvq --material b.mlvq` and `--material a.mlvq b.mlvq` both work
+            parser.add_argument("--material", dest="materials", action="extend", nargs="+",
+                                metavar="FILE", default=None,
+                                help=helptext + f" (paths joined by '{os.pathsep}')")
             parser.set_defaults(_env_materials=default)
             continue
         default = f.default
