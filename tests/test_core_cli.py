@@ -117,3 +117,13 @@ def test_no_opencl_platform_is_a_clear_error(monkeypatch):
     monkeypatch.setattr(cl, "get_platforms", no_platforms)
     with pytest.raises(DeviceUnavailable, match="no OpenCL platform found.*pocl"):
         opencl.OpenCLEvaluator(random_material_set(1))
+
+
+def test_device_from_the_environment(monkeypatch):
+    name, _ = opencl.list_devices()[0]
+    monkeypatch.setenv("PYOPENCL_CTX", "0")
+    assert opencl.Device().name == name
+    monkeypatch.delenv("PYOPENCL_CTX")
+    monkeypatch.setenv("MLVQ_DEVICE", "no-such-gpu")
+    with pytest.raises(DeviceUnavailable, match="no-such-gpu"):
+        opencl.Device()
