@@ -24,7 +24,7 @@ import numpy as np
 from mlvq.errors import DeviceUnavailable
 from mlvq.kernels import colour
 from mlvq.kernels import parametrization as pm
-from mlvq.kernels.presets import Preset, get_preset
+from mlvq.kernels.presets import Preset, float16_codebooks, get_preset
 from mlvq.materialset import MaterialSet
 
 logger = logging.getLogger(__name__)
@@ -175,7 +175,8 @@ def _common_defines(mset: MaterialSet) -> dict[str, str]:
 def _preset_defines(preset: Preset, layout: str) -> dict[str, str]:
     if layout not in pm.LAYOUT_WIDTH:
         raise ValueError(f"unknown layout {layout!r} (one of: {', '.join(pm.LAYOUT_WIDTH)})")
-    return {"BILINEAR_TEXEL": str(int(preset.bilinear_texel)),
+    return {"COMPACT": str(int(preset.compact)),
+            "BILINEAR_TEXEL": str(int(preset.bilinear_texel)),
             "NEAREST_VIEW": str(int(preset.nearest_view)),
             "NEAREST_LIGHT": str(int(preset.nearest_light)),
             "LAYOUT_VECTORS": str(int(layout == pm.VECTORS))}
@@ -232,6 +233,29 @@ def device_layout(mset: MaterialSet) -> tuple[dict[str, np.ndarray], dict[str, _
     return arrays, placed
 
 
+def compact_layout(mset: MaterialSet) -> dict[str, np.ndarray]:
+    """cl/layout.h's COMPACT arrays, from a set already rounded by float16_codebooks: float16
+    values and 16-bit rows, multiplied by their row lengths in the kernel."""
+    def half(a: np.ndarray) -> np.ndarray:
+        return np.ascontiguousarray(a, np.float32).astype(np.float16).view(np.uint16).astype(np.uint32)
+
+    def packed(index: np.ndarray, scale: np.ndarray) -> np.ndarray:
+        return (index.astype(np.uint32) | (half(scale) << 16)).reshape(-1)
+
+    m_rows = mset.m[mset.p3_index.reshape(-1)].astype(np.uint32)
+    c = half(mset.c)
+    return {
+        "p6": np.concatenate([packed(m.p6_index, m.p6_scale) for m in mset.materials.values()]),
+        "p4": packed(mset.p4_index, mset.p4_scale),
+        "p3": np.stack([m_rows[:, 0] | (m_rows[:, 1] << 16), half(mset.p3_scale).reshape(-1)],
+                       axis=1),
+        "p2": packed(mset.p2_index, mset.p2_scale),
+        "p1": half(mset.p1).reshape(-1).astype(np.uint16),
+        "i2": mset.i2.reshape(-1).astype(np.uint16),
+        "i1c": (c[:, 0] | (c[:, 1] << 16))[mset.i1.reshape(-1)],
+    }
+
+
 KERNEL_ARRAYS = ("p4", "p3", "p2", "p1", "i2", "i1c")
 ROWS_PER_ITEM = (1, 4, 8, 16)  # the kernel's VW (cl/simd.h)
 
@@ -254,20 +278,31 @@ class OpenCLEvaluator:
             raise ValueError(f"rows_per_item must be one of {ROWS_PER_ITEM}")
         self._defines = _common_defines(materials)
         arrays, self._placed = device_layout(materials)
-        self._buffers = {name: self.device.buffer(arr, name) for name, arr in arrays.items()}
-        self.resident_bytes = sum(b.size for b in self._buffers.values())
+        # resident layouts: float32 at once, the compact one on the first compact request
+        self._layouts = {False: self._upload(arrays)}
         self._io: dict[str, Any] = {}  # reusable coordinate/result buffers, grown on demand
         # rows, host seconds of the last dispatch (copies included) and, on a profiling
         # device, the kernel's own seconds
         self.last_dispatch: dict[str, float] = {}
 
     # -- resources -----------------------------------------------------------------------------
+    def _upload(self, arrays: dict[str, np.ndarray]) -> dict[str, Any]:
+        return {name: self.device.buffer(arr, name) for name, arr in arrays.items()}
+
+    @property
+    def resident_bytes(self) -> int:
+        return sum(b.size for layout in self._layouts.values() for b in layout.values())
+
+    def _resident(self, compact: bool) -> dict[str, Any]:
+        if compact not in self._layouts:
+            self._layouts[compact] = self._upload(compact_layout(float16_codebooks(self.materials)))
+        return self._layouts[compact]
+
     def release(self) -> None:
-        for buf in list(self._buffers.values()) + list(self._io.values()):
+        for buf in [b for layout in self._layouts.values() for b in layout.values()] + list(self._io.values()):
             self.device.free(buf)
-        self._buffers.clear()
+        self._layouts.clear()
         self._io.clear()
-        self.resident_bytes = 0
 
     def _io_buffer(self, name: str, nbytes: int, flags):
         buf = self._io.get(name)
@@ -286,8 +321,11 @@ class OpenCLEvaluator:
         return self.device.max_alloc // (4 * pm.LAYOUT_WIDTH[layout])
 
     def prepare(self, quality: str = "standard", layout: str = pm.ANGLES) -> None:
-        """Build the kernel for (quality, layout) ahead of the first request."""
-        self._kernel(get_preset(quality), layout)
+        """Build the kernel for (quality, layout), and upload its layout, ahead of the first
+        request."""
+        preset = get_preset(quality)
+        self._kernel(preset, layout)
+        self._resident(preset.compact)
 
     def _kernel(self, preset: Preset, layout: str):
         return self.device.kernel({**self._defines, **_preset_defines(preset, layout),
@@ -296,13 +334,14 @@ class OpenCLEvaluator:
     # -- evaluation ----------------------------------------------------------------------------
     def evaluate(self, material: str, coords: np.ndarray, quality: str = "standard",
                  layout: str = pm.ANGLES) -> np.ndarray:
-        if not self._buffers:
+        if not self._layouts:
             raise RuntimeError("this evaluator has been released")
         placed = self._placed.get(material)
         if placed is None:
             self.materials.material(material)  # raises the KeyError naming what exists
         preset = get_preset(quality)
         kern = self._kernel(preset, layout)
+        buffers = self._resident(preset.compact)
         width = pm.LAYOUT_WIDTH[layout]
         coords = np.ascontiguousarray(coords, dtype=np.float32)
         if coords.ndim != 2 or coords.shape[1] != width:
@@ -312,10 +351,12 @@ class OpenCLEvaluator:
         out = np.empty((n, 3), np.float32)
         step = self.max_rows_per_dispatch(layout)
         for start in range(0, n, step):
-            self._dispatch(kern, placed, coords[start:start + step], out[start:start + step])
+            self._dispatch(kern, buffers, placed, coords[start:start + step],
+                           out[start:start + step])
         return out
 
-    def _dispatch(self, kern, placed: _Placed, coords: np.ndarray, out: np.ndarray) -> None:
+    def _dispatch(self, kern, b: dict[str, Any], placed: _Placed, coords: np.ndarray,
+                  out: np.ndarray) -> None:
         cl, queue = self.device.cl, self.device.queue
         n = coords.shape[0]
         if n == 0:
@@ -325,7 +366,6 @@ class OpenCLEvaluator:
         cbuf = self._io_buffer("coords", coords.nbytes, mf.READ_ONLY)
         obuf = self._io_buffer("rgb", out.nbytes, mf.WRITE_ONLY)
         cl.enqueue_copy(queue, cbuf, coords, is_blocking=False)
-        b = self._buffers
         kern.set_args(cbuf, obuf, np.uint32(n), b["p6"], np.uint32(placed.offset),
                       np.uint32(placed.width), np.uint32(placed.height),
                       np.float32(placed.rgb_scale), *(b[k] for k in KERNEL_ARRAYS))

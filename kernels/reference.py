@@ -11,7 +11,7 @@ import numpy as np
 
 from mlvq.kernels import parametrization as pm
 from mlvq.kernels.colour import to_rgb
-from mlvq.kernels.presets import get_preset
+from mlvq.kernels.presets import float16_codebooks, get_preset
 from mlvq.materialset import MaterialSet
 
 CHUNK_ROWS = 1 << 15
@@ -26,11 +26,18 @@ class ReferenceEvaluator:
     def __init__(self, materials: MaterialSet, dtype=np.float64):
         self.materials = materials
         self.dtype = np.dtype(dtype)
+        self._compact: MaterialSet | None = None  # the float16-rounded set of compact presets
 
     def evaluate(self, material: str, coords: np.ndarray, quality: str = "standard",
                  layout: str = pm.ANGLES) -> np.ndarray:
-        mat = self.materials.material(material)
+        self.materials.material(material)  # raises the KeyError naming what exists
         preset = get_preset(quality)
+        mset = self.materials
+        if preset.compact:
+            if self._compact is None:
+                self._compact = float16_codebooks(self.materials, preset.name)
+            mset = self._compact
+        mat = mset.materials[material]
         coords = np.asarray(coords)
         width = pm.LAYOUT_WIDTH[layout]
         if coords.ndim != 2 or coords.shape[1] != width:
@@ -38,11 +45,11 @@ class ReferenceEvaluator:
         out = np.empty((coords.shape[0], 3), self.dtype)
         for start in range(0, coords.shape[0], CHUNK_ROWS):
             rows = coords[start:start + CHUNK_ROWS]
-            out[start:start + len(rows)] = self._decode(mat, rows, preset, layout)
+            out[start:start + len(rows)] = self._decode(mset, mat, rows, preset, layout)
         return out
 
-    def _decode(self, mat, coords, preset, layout) -> np.ndarray:
-        s, g, dt = self.materials, self.materials.grid, self.dtype
+    def _decode(self, s: MaterialSet, mat, coords, preset, layout) -> np.ndarray:
+        g, dt = s.grid, self.dtype
         q = pm.onion_from_coords(coords, layout, dt)
         rgb = np.zeros((coords.shape[0], 3), dt)
         rgb[~q.valid] = np.nan

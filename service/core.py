@@ -20,7 +20,7 @@ from typing import Any, Callable
 import numpy as np
 
 from mlvq import __version__
-from mlvq.errors import MLVQFormatError
+from mlvq.errors import InvalidInput, MLVQFormatError
 from mlvq.kernels import make_evaluator
 from mlvq.kernels import parametrization as pm
 from mlvq.materialset import MATERIAL_NAME, MaterialSet
@@ -232,6 +232,10 @@ class DeviceWorker:
             if rgb.shape != (len(coords), 3):  # scattering it would answer others wrongly
                 raise RuntimeError(f"the evaluator answered shape {list(rgb.shape)} for "
                                    f"{len(coords)} rows")
+        except InvalidInput as exc:  # the set cannot serve this quality (e.g. too big for half)
+            for job in batch:
+                job.deliver(BadRequest(str(exc)), error=True)
+            return
         except Exception:
             if len(batch) > 1:  # one request's trouble must not fail the others: go one by one
                 for job in batch:
@@ -242,6 +246,9 @@ class DeviceWorker:
                                   f"{head.material!r}"), error=True)
             return
         done = time.perf_counter()
+        # a compact preset's layout is uploaded on its first request
+        head.lset.resident_bytes = int(getattr(ev, "resident_bytes", head.lset.resident_bytes))
+        self._update_gauges()
         if rgb.dtype != np.float32:
             rgb = rgb.astype(np.float32)
         offset = 0

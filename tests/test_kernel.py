@@ -188,3 +188,36 @@ def test_every_vector_width_on_large_full_quality_batches(device, rows_per_item)
                              ReferenceEvaluator(mset).evaluate("m", coords, "full"),
                              f"vw{rows_per_item}/full")
     kernel.release()
+
+
+def test_half_preset_is_the_float16_rounded_decode(device):
+    from mlvq.materialset import MaterialSet
+    from importlib import resources
+    mset = MaterialSet.read(resources.files("mlvq") / "data" / "default.mlvq")
+    kernel = OpenCLEvaluator(mset, device)
+    float_bytes = kernel.resident_bytes
+    coords = random_coords(20_000, seed=21, below_horizon=0.05)
+    ref = ReferenceEvaluator(mset)
+    half = kernel.evaluate("default", coords, "half")
+    assert kernel.resident_bytes > float_bytes  # its compact layout came with the first request
+    assert_matches_reference(half, ref.evaluate("default", coords, "half"), "half")
+    # what float16 storage costs against the float32 codebooks: below 0.2 %
+    standard = ref.evaluate("default", coords, "standard")
+    rel = np.linalg.norm(half - standard) / np.linalg.norm(standard)
+    assert 0 < rel < 2e-3
+    kernel.release()
+
+
+def test_half_preset_refuses_what_float16_cannot_hold(device):
+    from mlvq import InvalidInput
+    big_rows = random_material_set(3, sizes={"N1": 70_000})
+    kernel = OpenCLEvaluator(big_rows, device)
+    with pytest.raises(InvalidInput, match="rows below 65536: p2_index.npy points to row"):
+        kernel.evaluate("first", random_coords(10), "half")
+    with pytest.raises(InvalidInput, match="rows below 65536"):
+        ReferenceEvaluator(big_rows).evaluate("first", random_coords(10), "half")
+    assert kernel.evaluate("first", random_coords(10), "standard").shape == (10, 3)
+    loud = random_material_set(4)
+    loud.p4_scale[0, 0] = 1e5
+    with pytest.raises(InvalidInput, match="p4_scale.npy: 100000 is beyond float16"):
+        OpenCLEvaluator(loud, device).evaluate("first", random_coords(10), "half")

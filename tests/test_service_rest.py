@@ -346,3 +346,15 @@ def test_content_length_reserves_no_memory():
     finally:
         tracemalloc.stop()
     assert peak < limit // 16, peak
+
+
+def test_quality_half_where_the_set_cannot_hold_it_is_a_400(tmp_path):
+    from mlvq.testing import random_material_set
+    path = tmp_path / "wide.mlvq"
+    random_material_set(5, sizes={"N1": 70_000}).write(path)
+    config = ServiceConfig(materials=[str(path)], port=0, grpc_port=-1, backend=available_backend())
+    with ServerThread(config) as server, httpx.Client(base_url=server.url, timeout=30) as http:
+        x = random_coords(50, seed=3)
+        r = post_raw(http, x, quality="half")
+        assert r.status_code == 400 and "rows below 65536" in r.json()["error"]
+        assert rgb_of(post_raw(http, x, quality="standard")).shape == (50, 3)

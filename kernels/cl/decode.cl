@@ -1,20 +1,11 @@
 /* The MLVQ decode (DESIGN.md section 4): each work-item decodes VW consecutive rows (simd.h).
+ * The codebooks are read through the loaders of layout.h (float32 or the compact float16 form).
  *
- * Device layout (repacked at load by kernels/opencl.py; offsets are element offsets, so no
- * multiply by a row length happens here):
- *   p6   uint2 [texels of all materials]   (P4 row * N_PHI, bits of p6_scale)
- *   p4   uint2 [N4 * N_PHI]               (P3 row * N_THETA, bits of p4_scale)
- *   p3   uint4 [N3 * N_THETA]             (P2 row * N_ALPHA, I2 row * N_ALPHA, bits of p3_scale, 0)
- *                                          -- the M table folded in: one dependent read fewer
- *   p2   uint2 [N2 * N_ALPHA]             (P1 row * N_BETA, bits of p2_scale)
- *   p1   float [N1 * N_BETA]
- *   i2   uint  [NI2 * N_ALPHA]            (I1 row * N_BETA)
- *   i1c  float2 [NI1 * N_BETA]            (C[I1]) -- the C table folded in
- *
- * Build-time defines: VW, the grid (N_PHI, N_THETA, N_ALPHA, N_BETA, BETA_SINE), COLOR_YUV and
- * its constants, the preset (BILINEAR_TEXEL, NEAREST_VIEW, NEAREST_LIGHT), LAYOUT_VECTORS and the
- * constants of parametrization.h.
+ * Build-time defines: VW, COMPACT, the grid (N_PHI, N_THETA, N_ALPHA, N_BETA, BETA_SINE),
+ * COLOR_YUV and its constants, the preset (BILINEAR_TEXEL, NEAREST_VIEW, NEAREST_LIGHT),
+ * LAYOUT_VECTORS and the constants of parametrization.h.
  */
+#include "layout.h"
 #include "parametrization.h"
 
 #define VIEW_TAPS (NEAREST_VIEW ? 1 : 2)
@@ -83,11 +74,11 @@ inline void store_rows(__global float *restrict rgb, uint first, uint n_rows, rg
 
 __kernel void mlvq_decode(__global const float *restrict coords, __global float *restrict rgb,
                           const uint n_rows,
-                          __global const uint2 *restrict p6, const uint p6_offset,
+                          __global const p6_t *restrict p6, const uint p6_offset,
                           const uint width, const uint height, const float rgb_scale,
-                          __global const uint2 *restrict p4, __global const uint4 *restrict p3,
-                          __global const uint2 *restrict p2, __global const float *restrict p1,
-                          __global const uint *restrict i2, __global const float2 *restrict i1c)
+                          __global const p4_t *restrict p4, __global const p3_t *restrict p3,
+                          __global const p2_t *restrict p2, __global const p1_t *restrict p1,
+                          __global const i2_t *restrict i2, __global const i1c_t *restrict i1c)
 {
     const uint first = get_global_id(0) * VW;
     if (first >= n_rows) return;
@@ -121,28 +112,28 @@ __kernel void mlvq_decode(__global const float *restrict coords, __global float 
 #endif
         /* Breadth first: every read of a level is issued before the next level needs them, so
          * the reads of a level (and of the VW rows) are independent and overlap in memory. */
-        uintV bits;
+        floatV scale;
         uintV p4_row[TEXELS];
         floatV w6[TEXELS];
         for (int k = 0; k < TEXELS; ++k) {
-            gather_u2(p6, p6_offset + texel[k], m, &p4_row[k], &bits);
-            w6[k] = texel_w[k] * as_floatV(bits);
+            load_p6(p6, p6_offset + texel[k], m, &p4_row[k], &scale);
+            w6[k] = texel_w[k] * scale;
         }
         uintV p3_row[TEXELS * VIEW_TAPS];
         floatV w4[TEXELS * VIEW_TAPS];
         for (int k = 0; k < TEXELS; ++k)
             for (int p = 0; p < VIEW_TAPS; ++p) {
                 const int j = k * VIEW_TAPS + p;
-                gather_u2(p4, p4_row[k] + tap_index(tp, p), m, &p3_row[j], &bits);
-                w4[j] = w6[k] * tap_weight(tp, p) * as_floatV(bits);
+                load_p4(p4, p4_row[k] + tap_index(tp, p), m, &p3_row[j], &scale);
+                w4[j] = w6[k] * tap_weight(tp, p) * scale;
             }
         uintV p2_row[ENTRIES], i2_row[ENTRIES];
         floatV w3[ENTRIES];
         for (int j = 0; j < TEXELS * VIEW_TAPS; ++j)
             for (int r = 0; r < VIEW_TAPS; ++r) {
                 const int e = j * VIEW_TAPS + r;
-                gather_u4(p3, p3_row[j] + tap_index(tq, r), m, &p2_row[e], &i2_row[e], &bits);
-                w3[e] = w4[j] * tap_weight(tq, r) * as_floatV(bits);
+                load_p3(p3, p3_row[j] + tap_index(tq, r), m, &p2_row[e], &i2_row[e], &scale);
+                w3[e] = w4[j] * tap_weight(tq, r) * scale;
             }
         uintV p1_row[ENTRIES * LIGHT_TAPS], i1_row[ENTRIES * LIGHT_TAPS];
         floatV s2[ENTRIES * LIGHT_TAPS];
@@ -150,9 +141,8 @@ __kernel void mlvq_decode(__global const float *restrict coords, __global float 
             for (int a = 0; a < LIGHT_TAPS; ++a) {
                 const int j = e * LIGHT_TAPS + a;
                 const uintV ia = tap_index(ta, a);
-                gather_u2(p2, p2_row[e] + ia, m, &p1_row[j], &bits);
-                s2[j] = as_floatV(bits);
-                i1_row[j] = gather_u(i2, i2_row[e] + ia, m);
+                load_p2(p2, p2_row[e] + ia, m, &p1_row[j], &s2[j]);
+                i1_row[j] = load_i2(i2, i2_row[e] + ia, m);
             }
         /* the last level: luminance from P1, chrominance from C[I1], then colour per m entry */
         for (int e = 0; e < ENTRIES; ++e) {
@@ -165,8 +155,8 @@ __kernel void mlvq_decode(__global const float *restrict coords, __global float 
                     const floatV wb = tap_weight(tb, b);
                     const uintV ib = tap_index(tb, b);
                     floatV cb, cr;
-                    ya += wb * gather_f(p1, p1_row[j] + ib, m);
-                    gather_f2(i1c, i1_row[j] + ib, m, &cb, &cr);
+                    ya += wb * load_p1(p1, p1_row[j] + ib, m);
+                    load_i1c(i1c, i1_row[j] + ib, m, &cb, &cr);
                     c1 += wa * wb * cb;
                     c2 += wa * wb * cr;
                 }

@@ -46,6 +46,7 @@ typedef MLVQ_CAT(int, VSUF) intV;
 #if VW == 1
 #define ANY(m) (m)
 inline uintV gather_u(__global const uint *restrict p, uintV i, intV m) { return m ? p[i] : 0u; }
+inline uintV gather_us(__global const ushort *restrict p, uintV i, intV m) { return m ? (uint)p[i] : 0u; }
 inline floatV gather_f(__global const float *restrict p, uintV i, intV m) { return m ? p[i] : 0.0f; }
 inline void gather_u2(__global const uint2 *restrict p, uintV i, intV m, uintV *x, uintV *y)
 {
@@ -70,12 +71,14 @@ inline void gather_f2(__global const float2 *restrict p, uintV i, intV m, floatV
 #define ANY(m) any(m)
 #define LANE_U(k) r.s##k = m.s##k ? p[i.s##k] : 0u;
 #define LANE_F(k) r.s##k = m.s##k ? p[i.s##k] : 0.0f;
+#define LANE_US(k) r.s##k = m.s##k ? (uint)p[i.s##k] : 0u;
 #define LANE_U2(k) { const uint2 e = m.s##k ? p[i.s##k] : (uint2)(0u); x->s##k = e.x; y->s##k = e.y; }
 #define LANE_U4(k) { const uint4 e = m.s##k ? p[i.s##k] : (uint4)(0u); \
                      x->s##k = e.x; y->s##k = e.y; z->s##k = e.z; }
 #define LANE_F2(k) { const float2 e = m.s##k ? p[i.s##k] : (float2)(0.0f); x->s##k = e.x; y->s##k = e.y; }
 inline uintV gather_u(__global const uint *restrict p, uintV i, intV m) { uintV r; LANES(LANE_U) return r; }
 inline floatV gather_f(__global const float *restrict p, uintV i, intV m) { floatV r; LANES(LANE_F) return r; }
+inline uintV gather_us(__global const ushort *restrict p, uintV i, intV m) { uintV r; LANES(LANE_US) return r; }
 inline void gather_u2(__global const uint2 *restrict p, uintV i, intV m, uintV *x, uintV *y) { LANES(LANE_U2) }
 inline void gather_u4(__global const uint4 *restrict p, uintV i, intV m, uintV *x, uintV *y, uintV *z)
 {
