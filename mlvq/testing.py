@@ -55,12 +55,19 @@ def random_material_set(seed: int = 0, *, color_model: str = "ycbcr", grid: Grid
     return mset
 
 
-def sizes_for_bytes(target_bytes: int, grid: Grid) -> dict[str, int]:
-    """Codebook row counts whose arrays add up to about `target_bytes` (for benchmarks)."""
+# Share of a set's bytes per codebook, roughly as in compressed BTFs: the per-texel and view
+# levels dominate, the chrominance tables are small.
+BYTE_SHARES = {"N4": 0.25, "N3": 0.25, "NM": 0.05, "N2": 0.2, "N1": 0.15, "NI2": 0.04,
+               "NI1": 0.04, "NC": 0.02}
+
+
+def sizes_for_bytes(target_bytes: int, grid: Grid, max_rows: int = 1 << 16) -> dict[str, int]:
+    """Codebook row counts whose arrays add up to about `target_bytes` (for benchmarks), at most
+    `max_rows` rows each (so the compact presets can hold them)."""
     per_row = {"N4": 8 * grid.n_phi, "N3": 8 * grid.n_theta, "NM": 8, "N2": 8 * grid.n_alpha,
                "N1": 4 * grid.n_beta, "NI2": 4 * grid.n_alpha, "NI1": 4 * grid.n_beta, "NC": 8}
-    share = target_bytes / len(per_row)
-    return {k: max(2, int(share / v)) for k, v in per_row.items()}
+    return {k: int(min(max_rows, max(2, BYTE_SHARES[k] * target_bytes / per_row[k])))
+            for k in per_row}
 
 
 def random_coords(n: int, seed: int = 0, layout: str = "angles", *, below_horizon: float = 0.0,
