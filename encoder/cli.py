@@ -96,8 +96,13 @@ def settings_from(args: argparse.Namespace, btfs: list[BTF]) -> Settings:
     if grid.n_phi < 1 or min(grid.n_theta, grid.n_alpha, grid.n_beta) < 2:
         raise InvalidInput(f"--grid {args.grid}: n_phi >= 1 and the others >= 2")
     model = args.color_model or default_color_model(btfs)
+    if not 0 <= args.quality <= 1:
+        raise InvalidInput(f"--quality must be in [0, 1], got {args.quality}")
     th = Thresholds.from_quality(args.quality, model)
     overrides = {k: getattr(args, f"eps_{k}") for k in ("p4", "p3", "p2", "p1", "chroma")}
+    for k, v in overrides.items():
+        if v is not None and not (np.isfinite(v) and v >= 0):
+            raise InvalidInput(f"--eps-{k} must be a number >= 0 (0 is lossless), got {v}")
     th = Thresholds(**{k: (v if v is not None else getattr(th, k)) for k, v in overrides.items()})
     return Settings(grid=grid, color_model=model, thresholds=th,
                     progress=not getattr(args, "no_progress", True) and sys.stderr.isatty())
@@ -120,6 +125,8 @@ def _crop(spec: str | None) -> tuple[int, int] | None:
         w, h = (int(v) for v in spec.lower().split("x"))
     except ValueError:
         raise InvalidInput(f"--crop wants WxH, got {spec!r}") from None
+    if w < 1 or h < 1:
+        raise InvalidInput(f"--crop {spec}: W and H must be at least 1")
     return w, h
 
 
@@ -131,18 +138,33 @@ def _load_all(pairs: list[tuple[str, Path]], crop: tuple[int, int] | None = None
         if name in btfs:
             raise InvalidInput(f"material {name!r} is given twice")
         btfs[name] = load_btf(path, crop, name)
+        if crop and (btfs[name].width < crop[0] or btfs[name].height < crop[1]):
+            log.warning("--crop %dx%d is larger than %s (%dx%d texels): using all of it",
+                        crop[0], crop[1], path, btfs[name].width, btfs[name].height)
     return btfs
+
+
+def _write(path: Path, write) -> None:
+    """Run `write(path)`; an unwritable place is a clear error naming the path."""
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        write(path)
+    except OSError as exc:
+        raise InvalidInput(f"{path}: cannot write: {exc.strerror or exc}") from None
 
 
 def cmd_compress(args: argparse.Namespace) -> int:
     pairs = _parse_materials(args.material)
     if args.input is not None:
-        stem = args.input.stem if args.input.suffix else args.input.name
+        given = args.input.resolve()  # "." and ".." are named after the folder they are
+        stem = given.stem if given.is_file() else given.name
         name = "".join(ch if MATERIAL_NAME.fullmatch(ch) else "_" for ch in stem)[:64] or "material"
         pairs.insert(0, (name, args.input))
     if not pairs:
         raise InvalidInput("nothing to compress: give IN and/or -m NAME=PATH")
-    btfs = _load_all(pairs, _crop(args.crop))
+    crop = _crop(args.crop)
+    settings_from(args, [])  # a bad option fails before a big set is read
+    btfs = _load_all(pairs, crop)
     settings = settings_from(args, list(btfs.values()))
     t0 = time.perf_counter()
     mset = compress_btfs(btfs, settings, {"command": "mlvq compress"})
@@ -151,12 +173,11 @@ def cmd_compress(args: argparse.Namespace) -> int:
         from mlvq.encoder.metrics import material_errors
 
         mset.info["errors"] = {n: material_errors(mset, n, b) for n, b in btfs.items()}
-    args.output.parent.mkdir(parents=True, exist_ok=True)
-    mset.write(args.output)
+    _write(args.output, mset.write)
     size = args.output.stat().st_size
     source = sum(b.source_bytes() for b in btfs.values())
     texels = sum(b.width * b.height for b in btfs.values())
-    print(f"wrote {args.output}: {len(btfs)} material(s), {size} bytes, ratio 1:{source / size:.0f} "
+    print(f"wrote {args.output}: {len(btfs)} material(s), {size} bytes, ratio 1:{source / size:.3g} "
           f"against {source} source bytes, {seconds:.1f} s ({1e6 * seconds / texels:.0f} us/texel)")
     for name, err in mset.info.get("errors", {}).items():
         print(f"  {name}: PSNR {err['psnr_db']:.2f} dB, RMSE {err['rmse']:.4g}, "
@@ -175,6 +196,9 @@ def _directions(path: Path | None) -> tuple[np.ndarray, np.ndarray]:
     if rows.ndim != 2 or rows.shape[1] not in (2, 4):
         raise InvalidInput(f"{path}: directions need 2 columns (theta phi) or 4 (tl pl tv pv), "
                            f"got shape {list(rows.shape)}")
+    theta = rows[:, 0::2]
+    if not np.isfinite(rows).all() or theta.min() < 0 or theta.max() > np.pi / 2 + 1e-9:
+        raise InvalidInput(f"{path}: every theta must be in 0 to 90 degrees (from the normal)")
     if rows.shape[1] == 2:
         return product_sampling(rows, rows)
     return rows[:, :2], rows[:, 2:]
@@ -190,17 +214,17 @@ def cmd_synth(args: argparse.Namespace) -> int:
                      depth=args.depth, exposure=args.exposure)
     suffix = args.out.suffix.lower()
     if suffix == ".npz":
-        save_npz(btf, args.out)
+        _write(args.out, lambda p: save_npz(btf, p))
     elif suffix == ".btf":
         if not args.hdr:
             raise InvalidInput("a BDIF .btf holds half floats: use --hdr")
-        write_bdif(btf, args.out)
+        _write(args.out, lambda p: write_bdif(btf, p))
     else:
         fmt = args.format or ("exr" if args.hdr else "png")
         if (fmt == "exr") != args.hdr:
             raise InvalidInput(f"--format {fmt} does not fit {'HDR' if args.hdr else 'LDR'} data "
                                "(exr is for --hdr, png/jpg for 8-bit)")
-        write_folder(btf, args.out, "." + fmt, args.per_view)
+        _write(args.out, lambda p: write_folder(btf, p, "." + fmt, args.per_view))
     print(f"wrote {args.out}: {args.kind}, {args.size}x{args.size} texels, "
           f"{btf.n_directions} direction pairs, {'HDR' if args.hdr else 'LDR'}, seed {args.seed}")
     return 0
@@ -220,5 +244,5 @@ def cmd_metrics(args: argparse.Namespace) -> int:
         print(f"{name:<20} {e['samples']:>9} {e['rmse']:>10.4g} {e['psnr_db']:>8.2f} "
               f"{e['delta_e2000_mean']:>9.2f} {e['delta_e2000_p95']:>9.2f}")
     if args.json:
-        args.json.write_text(json.dumps(out, indent=1))
+        _write(args.json, lambda p: p.write_text(json.dumps(out, indent=1)))
     return 0

@@ -235,10 +235,12 @@ class Compressor:
         g, chunk, prog = self.s.grid, self.s.chunk, self.s.progress
         p, q, a, b = g.n_phi, g.n_theta, g.n_alpha, g.n_beta
         t0 = time.perf_counter()
-        x4 = np.ascontiguousarray(values, np.float32).reshape(height * width, -1)
+        # the decode clamps every colour at 0 (and yuv makes Y <= 0 black), so negative
+        # values (noise in measured HDR data) are clamped here, where the fit can account for it
+        x4 = np.maximum(np.asarray(values, np.float32), 0).reshape(height * width, p * q * a * b * 3)
         # top-down: search, and split what matches nothing into the next level down
         e4, new4 = self.p4.assign(x4, chunk, prog)
-        x3 = self.p4.normalize(x4[new4])[0].reshape(len(new4) * p, -1)
+        x3 = self.p4.normalize(x4[new4])[0].reshape(len(new4) * p, q * a * b * 3)
         e3, new3 = self.p3.assign(x3, chunk, prog)
         x2 = self.p3.normalize(x3[new3])[0].reshape(len(new3) * q, a * b, 3)
         ycc = from_rgb(self.s.color_model, x2)
@@ -248,7 +250,7 @@ class Compressor:
             s_lum = np.sqrt(np.mean(np.square(ycc[..., 0]), axis=1))
             chroma = np.where(s_lum[:, None, None] > TINY,
                               chroma / np.maximum(s_lum, TINY)[:, None, None], 0.0)
-        chroma = chroma.astype(np.float32).reshape(len(x2), -1)
+        chroma = chroma.astype(np.float32).reshape(len(x2), a * b * 2)
         e2, new2 = self.p2.assign(lum, chunk, prog)
         ei2, newi2 = self.i2.assign(chroma, chunk, prog)
         x1 = self.p2.normalize(lum[new2])[0].reshape(len(new2) * a, b)
@@ -274,16 +276,16 @@ class Compressor:
         self._append("p2_scale", s2.reshape(len(new2), a))
         self.p2.add_recon((s2[:, None] * r1).reshape(len(new2), a * b))
         m = self._m_entries(e2, ei2)
-        r2 = self._m_gather(m).reshape(len(x2), -1)
-        s3 = _ls_scale(x2.reshape(len(x2), -1), r2)
+        r2 = self._m_gather(m)
+        s3 = _ls_scale(x2.reshape(len(x2), a * b * 3), r2)
         self._append("p3_index", _index(m).reshape(len(new3), q))
         self._append("p3_scale", s3.reshape(len(new3), q))
-        self.p3.add_recon((s3[:, None] * r2).reshape(len(new3), -1))
+        self.p3.add_recon((s3[:, None] * r2).reshape(len(new3), q * a * b * 3))
         r3 = self.p3.gather(e3)
         s4 = _ls_scale(x3, r3)
         self._append("p4_index", _index(e3).reshape(len(new4), p))
         self._append("p4_scale", s4.reshape(len(new4), p))
-        self.p4.add_recon((s4[:, None] * r3).reshape(len(new4), -1))
+        self.p4.add_recon((s4[:, None] * r3).reshape(len(new4), p * q * a * b * 3))
         s6 = _ls_scale(x4, self.p4.gather(e4))
         self.materials[name] = Material(name, _index(e4).reshape(height, width),
                                         s6.reshape(height, width), float(rgb_scale))

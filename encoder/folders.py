@@ -1,6 +1,6 @@
 """BTF image folders (DESIGN.md section 6): one image per direction pair, named by the UTIA /
 Bonn UBO2003 tokens `tl<deg>`, `pl<deg>`, `tv<deg>`, `pv<deg>` (3-digit whole degrees, separated
-by `_` or spaces), in one folder or in per-view subfolders that carry some of the tokens."""
+by `_` or spaces; shorter numbers are read too), in one folder or in per-view subfolders that carry some of the tokens."""
 
 from __future__ import annotations
 
@@ -17,7 +17,9 @@ from mlvq.errors import InvalidInput
 log = logging.getLogger(__name__)
 
 KEYS = ("tl", "pl", "tv", "pv")
-TOKEN = re.compile(r"(?<![a-z])(tl|pl|tv|pv)(\d{3})(?!\d)", re.IGNORECASE)
+# 3-digit degrees as in the data sets; 1 or 2 digits (tl15_pl0...) are read as well
+TOKEN = re.compile(r"(?<![a-z])(tl|pl|tv|pv)(\d{1,3})(?!\d)", re.IGNORECASE)
+LIMIT = {"tl": 90, "tv": 90, "pl": 359, "pv": 359}  # theta from +z, phi in [0, 360)
 
 
 def parse_name(relative: Path) -> tuple[float, float, float, float] | None:
@@ -28,13 +30,16 @@ def parse_name(relative: Path) -> tuple[float, float, float, float] | None:
             key = key.lower()
             if key in found and found[key] != int(deg):
                 raise InvalidInput(f"{relative}: {key} given twice ({found[key]:03d} and {deg})")
+            if int(deg) > LIMIT[key]:
+                raise InvalidInput(f"{relative}: {key}{deg} is out of range ({key} is in 0 to "
+                                   f"{LIMIT[key]} degrees)")
             found[key] = int(deg)
     if not found:
         return None
     missing = [k for k in KEYS if k not in found]
     if missing:
         raise InvalidInput(f"{relative}: the name lacks {', '.join(missing)} "
-                           "(need tl, pl, tv and pv, 3-digit degrees)")
+                           "(need tl, pl, tv and pv, whole degrees)")
     return tuple(float(found[k]) for k in KEYS)  # type: ignore[return-value]
 
 
@@ -106,19 +111,24 @@ def write_folder(btf: BTF, folder: str | Path, suffix: str = ".png",
                  per_view: bool = False) -> list[Path]:
     """Write one image per direction pair; `per_view` puts each view in a `tvXXX_pvXXX` folder."""
     folder = Path(folder)
-    folder.mkdir(parents=True, exist_ok=True)
     light = whole_degrees(btf.light, "light")
     view = whole_degrees(btf.view, "view")
-    paths = []
-    for d in range(btf.n_directions):
+    paths: list[Path] = []
+    first: dict[Path, int] = {}
+    for d in range(btf.n_directions):  # all names first: a clash writes nothing
         (tl, pl), (tv, pv) = light[d], view[d]
         if per_view:
-            sub = folder / f"tv{tv:03d}_pv{pv:03d}"
-            sub.mkdir(exist_ok=True)
-            path = sub / f"tl{tl:03d}_pl{pl:03d}{suffix}"
+            path = folder / f"tv{tv:03d}_pv{pv:03d}" / f"tl{tl:03d}_pl{pl:03d}{suffix}"
         else:
             path = folder / f"tl{tl:03d}_pl{pl:03d}_tv{tv:03d}_pv{pv:03d}{suffix}"
-        write_image(path, btf.images[d])
+        if path in first:
+            raise InvalidInput(f"{path.relative_to(folder)}: direction pairs {first[path]} and "
+                               f"{d} are the same in whole degrees (one image per pair)")
+        first[path] = d
         paths.append(path)
+    folder.mkdir(parents=True, exist_ok=True)
+    for d, path in enumerate(paths):
+        path.parent.mkdir(exist_ok=True)
+        write_image(path, btf.images[d])
     log.info("wrote %d images to %s", len(paths), folder)
     return paths

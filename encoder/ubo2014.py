@@ -88,8 +88,14 @@ def read_bdif(path: str | Path, crop: tuple[int, int] | None = None,
     nc, nl, nv = meta["channels"], len(lights), len(views)
     per_texel = nv * nl * nc
     stored = np.flatnonzero(mask.reshape(-1))
-    data = np.zeros((height * width, nv, nl, nc), np.float16)
     per_chunk = width * lines
+    n_chunks = -(-len(stored) // per_chunk)
+    need = 4 * n_chunks + 2 * len(stored) * per_texel
+    if cur.pos + need > len(raw):  # before allocating the whole BTF
+        raise InvalidInput(f"{path}: truncated BDIF file: {len(stored)} texels of {nv} views x "
+                           f"{nl} lights x {nc} channels need {need} bytes after offset "
+                           f"{cur.pos}, the file has {len(raw) - cur.pos}")
+    data = np.zeros((height * width, nv, nl, nc), np.float16)
     for k, start in enumerate(range(0, len(stored), per_chunk)):
         count = min(per_chunk, len(stored) - start)
         size = cur.u32(f"chunk {k} size")

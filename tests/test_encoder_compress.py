@@ -177,3 +177,103 @@ def test_default_material_ships_and_decodes():
     rgb = ReferenceEvaluator(mset, np.float32).evaluate(
         "default", np.array([[0.3, 0.6, 0.4, 1.0, 0.2, 2.0]], np.float32))
     assert np.isfinite(rgb).all() and rgb.max() > 0
+
+
+def _grid_check(btf: BTF, grid: Grid, model: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(decoded, resampled, well-defined mask) at every texel x grid point, lossless tree."""
+    from mlvq.encoder.resample import resample
+
+    mset = compress_btfs({"m": btf}, Settings(grid=grid, color_model=model, thresholds=LOSSLESS))
+    mset = MaterialSet.read(_bytes(mset))
+    coords, ok = grid_coords(grid, btf.width, btf.height)
+    got = ReferenceEvaluator(mset).evaluate("m", coords)
+    return got, resample(btf, grid).reshape(-1, 3), ok
+
+
+SMALL_DIRS = product_sampling(ring_directions(((0, 1), (30, 6), (60, 8))),
+                              ring_directions(((0, 1), (30, 4), (60, 6))))
+
+
+@pytest.mark.parametrize("model", ["ycbcr", "yuv"])
+@pytest.mark.parametrize("spacing", ["angle", "sine"])
+def test_compress_btfs_decodes_the_resampled_grid(model, spacing):
+    btf = synthesize("bumps", 3, 1, hdr=True, light=SMALL_DIRS[0], view=SMALL_DIRS[1], exposure=3)
+    got, want, ok = _grid_check(btf, Grid(4, 3, 5, 7, beta_spacing=spacing), model)
+    np.testing.assert_allclose(got[ok], want[ok], rtol=2e-5, atol=1e-6)
+
+
+@pytest.mark.parametrize("model", ["ycbcr", "yuv"])
+@pytest.mark.parametrize("quality", [None, 0.5])
+def test_black_texture_and_single_bright_texel(model, quality):
+    th = LOSSLESS if quality is None else Thresholds.from_quality(quality, model)
+    settings = Settings(grid=Grid(4, 3, 5, 5), color_model=model, thresholds=th)
+    black = np.zeros((len(SMALL_DIRS[0]), 3, 2, 3), np.float32)
+    bright = black.copy()
+    bright[:, 1, 0] = [5.0, 0.2, 0.0]
+    btfs = {"black": BTF(black, *SMALL_DIRS, hdr=True), "bright": BTF(bright, *SMALL_DIRS, hdr=True)}
+    mset = MaterialSet.read(_bytes(compress_btfs(btfs, settings)))
+    coords, _ = grid_coords(settings.grid, 2, 3)
+    ev = ReferenceEvaluator(mset)
+    np.testing.assert_array_equal(ev.evaluate("black", coords), 0)
+    got = ev.evaluate("bright", coords).reshape(6, -1, 3)
+    assert np.isfinite(got).all()
+    np.testing.assert_array_equal(np.delete(got, 2, axis=0), 0)       # texel (u 0, v 1)
+    np.testing.assert_allclose(got[2], np.broadcast_to([5.0, 0.2, 0.0], got[2].shape), atol=2e-5)
+    alone = compress_btfs({"black": btfs["black"]}, settings)        # nothing but black
+    np.testing.assert_array_equal(ReferenceEvaluator(alone).evaluate("black", coords), 0)
+
+
+@pytest.mark.parametrize("model", ["ycbcr", "yuv"])
+def test_negative_values_decode_clamped_not_black(model):
+    # measured HDR data holds small negative values; the decode clamps at 0, and for yuv a
+    # slightly negative luminance must not turn a texel with a positive channel black
+    rng = np.random.default_rng(0)
+    images = rng.uniform(-0.1, 1.0, (len(SMALL_DIRS[0]), 3, 3, 3)).astype(np.float32)
+    got, want, ok = _grid_check(BTF(images, *SMALL_DIRS, hdr=True), Grid(4, 3, 5, 5), model)
+    assert (want < 0).any()
+    np.testing.assert_allclose(got[ok], np.maximum(want, 0)[ok], atol=2e-6)
+
+
+def _parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser()
+    cli.register(parser.add_subparsers())
+    return parser
+
+
+def test_cli_compress_bad_options_are_clear_errors(tmp_path):
+    from mlvq.errors import InvalidInput
+
+    parser = _parser()
+    src = tmp_path / "w.npz"
+    args = parser.parse_args(["synth", str(src), "--size", "3", "--directions",
+                              str(_dirs_file(tmp_path))])
+    args.func(args)
+    base = ["compress", str(src), "-o", str(tmp_path / "o.mlvq"), "--grid", "4,3,5,5"]
+    for extra, message in ((["--crop", "0x2"], "--crop"), (["--crop=-2x2"], "--crop"),
+                           (["--eps-p1", "-0.1"], "--eps-p1"), (["--quality", "1.5"], "--quality"),
+                           (["-o", str(tmp_path)], "cannot write")):
+        args = parser.parse_args(base + extra)
+        with pytest.raises(InvalidInput, match=message):
+            args.func(args)
+    assert not (tmp_path / "o.mlvq").exists()
+
+
+def _dirs_file(tmp_path):
+    path = tmp_path / "dirs.txt"
+    path.write_text("0 0\n30 0\n30 120\n30 240\n")
+    return path
+
+
+def test_cli_compress_names_a_dot_folder_after_it(tmp_path, monkeypatch):
+    parser = _parser()
+    folder = tmp_path / "velvet"
+    args = parser.parse_args(["synth", str(folder), "--size", "3", "--directions",
+                              str(_dirs_file(tmp_path))])
+    args.func(args)
+    monkeypatch.chdir(folder)
+    args = parser.parse_args(["compress", ".", "-o", str(tmp_path / "o.mlvq"), "--grid", "4,3,5,5",
+                              "--crop", "9x2"])   # larger than 3 wide: all 3 columns
+    assert args.func(args) == 0
+    mset = MaterialSet.read(tmp_path / "o.mlvq")
+    assert list(mset.materials) == ["velvet"]
+    assert (mset.materials["velvet"].width, mset.materials["velvet"].height) == (3, 2)

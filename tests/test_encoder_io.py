@@ -124,3 +124,34 @@ def test_npz_round_trip(tmp_path):
         r = load_npz(tmp_path / "a.npz")
         assert r.hdr == hdr
         np.testing.assert_array_equal(r.images, b.images)
+
+
+def test_folder_names_with_short_degrees(tmp_path):
+    import re
+
+    b = small()
+    ref = read_folder(tmp_path / "g") if write_folder(b, tmp_path / "g") else None
+    for path in write_folder(b, tmp_path / "f"):   # tl045_pl000_... -> tl45_pl0_...
+        path.rename(path.with_name(re.sub(r"(tl|pl|tv|pv)0*(\d)", r"\1\2", path.name)))
+    assert (tmp_path / "f" / "tl45_pl90_tv30_pv120.png").exists()
+    r = read_folder(tmp_path / "f")
+    np.testing.assert_array_equal(r.images, ref.images)
+    np.testing.assert_allclose(r.light, ref.light)
+    np.testing.assert_allclose(r.view, ref.view)
+
+
+def test_folder_names_out_of_range(tmp_path):
+    for bad in ("tl095_pl000_tv000_pv000.png", "tl000_pl360_tv000_pv000.png"):
+        folder = tmp_path / bad[:5]
+        folder.mkdir()
+        (folder / bad).write_bytes(b"")
+        with pytest.raises(InvalidInput, match="out of range"):
+            read_folder(folder)
+
+
+def test_write_folder_refuses_pairs_that_share_a_name(tmp_path):
+    b = small()
+    b.light[3], b.view[3] = b.light[2], b.view[2]   # the same pair twice
+    with pytest.raises(InvalidInput, match="same in whole degrees"):
+        write_folder(b, tmp_path / "f")
+    assert not (tmp_path / "f").exists()
