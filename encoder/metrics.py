@@ -7,6 +7,7 @@ import numpy as np
 
 from mlvq.encoder.btf import BTF
 from mlvq.encoder.colourspace import linear_to_lab
+from mlvq.errors import InvalidInput
 from mlvq.kernels.reference import ReferenceEvaluator
 from mlvq.materialset import MaterialSet
 
@@ -82,6 +83,11 @@ def material_errors(mset: MaterialSet, material: str, btf: BTF,
                     max_samples: int | None = DEFAULT_SAMPLES, quality: str = "standard",
                     seed: int = 0) -> dict[str, float]:
     """Decode `material` at the measured directions of `btf` and compare."""
+    mat = mset.material(material)
+    if (mat.width, mat.height) != (btf.width, btf.height):
+        raise InvalidInput(f"material {material!r} has {mat.width}x{mat.height} texels but its "
+                           f"source {btf.info.get('source', btf.name)} has {btf.width}x"
+                           f"{btf.height} (was it compressed with --crop?)")
     d, t = sample_pairs(btf, max_samples, seed)
     decoded = ReferenceEvaluator(mset, np.float32).evaluate(material, coords_for(btf, d, t),
                                                             quality=quality)

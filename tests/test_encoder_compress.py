@@ -277,3 +277,12 @@ def test_cli_compress_names_a_dot_folder_after_it(tmp_path, monkeypatch):
     mset = MaterialSet.read(tmp_path / "o.mlvq")
     assert list(mset.materials) == ["velvet"]
     assert (mset.materials["velvet"].width, mset.materials["velvet"].height) == (3, 2)
+
+
+def test_metrics_refuse_a_source_of_another_size():
+    from mlvq.errors import InvalidInput
+
+    btf = BTF(np.full((len(SMALL_DIRS[0]), 4, 4, 3), 0.5, np.float32), *SMALL_DIRS, hdr=False)
+    mset = compress_btfs({"m": btf.crop(2, 2)}, Settings(grid=Grid(4, 3, 5, 5)))
+    with pytest.raises(InvalidInput, match="2x2 texels .* 4x4"):
+        material_errors(mset, "m", btf)
