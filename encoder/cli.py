@@ -15,7 +15,7 @@ from mlvq.encoder.btf import BTF, product_sampling, ring_directions, save_npz
 from mlvq.encoder.compress import DEFAULT_GRID, Settings, Thresholds, compress_btfs, \
     default_color_model
 from mlvq.errors import InvalidInput
-from mlvq.materialset import COLOR_MODELS, MATERIAL_NAME, Grid, MaterialSet
+from mlvq.materialset import COLOR_MODELS, MATERIAL_NAME, Grid, MaterialSet, valid_material_name
 
 log = logging.getLogger(__name__)
 
@@ -112,7 +112,7 @@ def _parse_materials(specs: list[str]) -> list[tuple[str, Path]]:
     out = []
     for spec in specs:
         name, sep, path = spec.partition("=")
-        if not sep or not MATERIAL_NAME.fullmatch(name) or not path:
+        if not sep or not valid_material_name(name) or not path:
             raise InvalidInput(f"-m {spec!r}: want NAME=PATH with NAME matching [A-Za-z0-9._-]{{1,64}}")
         out.append((name, Path(path)))
     return out

@@ -25,6 +25,13 @@ VERSION = 1
 COLOR_MODELS = ("ycbcr", "yuv")
 BETA_SPACINGS = ("angle", "sine")
 MATERIAL_NAME = re.compile(r"[A-Za-z0-9._-]{1,64}")
+# DESIGN.md's pattern admits "." and "..", which as `materials/<name>/` members would step
+# out of the folder when the archive is unpacked: they are refused.
+_DOT_NAMES = (".", "..")
+
+
+def valid_material_name(name: object) -> bool:
+    return isinstance(name, str) and bool(MATERIAL_NAME.fullmatch(name)) and name not in _DOT_NAMES
 # What zipfile and zlib raise for a damaged archive: besides BadZipFile, a corrupt central
 # directory gives ValueError (negative seek), unknown compression or encryption flags give
 # NotImplementedError or RuntimeError.
@@ -296,9 +303,9 @@ def _parse_material_entries(head: dict[str, Any]) -> list[dict[str, Any]]:
         if not isinstance(e, dict):
             raise MLVQFormatError("header.json", f"{where} must be an object")
         name = e.get("name")
-        if not isinstance(name, str) or not MATERIAL_NAME.fullmatch(name):
+        if not valid_material_name(name):
             raise MLVQFormatError("header.json", f"{where}.name {name!r} must match "
-                                  "[A-Za-z0-9._-]{1,64}")
+                                  "[A-Za-z0-9._-]{1,64} and not be '.' or '..'")
         if name in seen:
             raise MLVQFormatError("header.json", f"material {name!r} is listed twice")
         seen.add(name)
@@ -364,8 +371,9 @@ def _check_range(member: str, arr: np.ndarray, n: int, target: str) -> None:
 
 def _validate_material(mat: Material, n4: int) -> None:
     base = f"materials/{mat.name}/"
-    if not isinstance(mat.name, str) or not MATERIAL_NAME.fullmatch(mat.name):
-        raise MLVQFormatError(base, f"material name {mat.name!r} must match [A-Za-z0-9._-]{{1,64}}")
+    if not valid_material_name(mat.name):
+        raise MLVQFormatError(base, f"material name {mat.name!r} must match [A-Za-z0-9._-]{{1,64}} "
+                              "and not be '.' or '..'")
     if not isinstance(mat.p6_index, np.ndarray) or mat.p6_index.ndim != 2:
         raise MLVQFormatError(base + "p6_index.npy", "must be a 2-D array [height, width]")
     h, w = mat.p6_index.shape

@@ -23,7 +23,7 @@ from mlvq import __version__
 from mlvq.errors import InvalidInput, MLVQFormatError
 from mlvq.kernels import make_evaluator
 from mlvq.kernels import parametrization as pm
-from mlvq.materialset import MATERIAL_NAME, MaterialSet
+from mlvq.materialset import MaterialSet, valid_material_name
 from mlvq.service import wire
 from mlvq.service.config import ServiceConfig
 from mlvq.service.errors import BadRequest, Internal, NotFound, ServiceError, TooLarge, Unavailable
@@ -368,7 +368,7 @@ class Core:
 
     def load_from_repository(self, name: str) -> LoadedSet:
         """Load NAME.mlvq from the model repository; a loaded name is reloaded from its file."""
-        if not MATERIAL_NAME.fullmatch(name):
+        if not valid_material_name(name):
             raise BadRequest(f"model name {name!r} must match [A-Za-z0-9._-]{{1,64}}")
         repo = self.config.model_repository
         if repo:
@@ -384,7 +384,7 @@ class Core:
         raise NotFound(f"no material set {name!r} {where}")
 
     def register(self, name: str, mset: MaterialSet, source: str) -> LoadedSet:
-        if not MATERIAL_NAME.fullmatch(name):
+        if not valid_material_name(name):
             raise BadRequest(f"material set name {name!r} must match [A-Za-z0-9._-]{{1,64}}")
         if mset.nbytes > self.config.device_memory_bytes:
             raise TooLarge(f"material set {name!r} needs about {mset.nbytes} bytes on the device; "

@@ -724,3 +724,16 @@ def test_write_is_byte_for_byte_deterministic(tmp_path):
     time.sleep(2.1)  # ZIP timestamps have a two-second resolution
     random_material_set(3).write(second)
     assert first.read_bytes() == second.read_bytes()
+
+
+@pytest.mark.parametrize("name", [".", ".."])
+def test_dot_names_are_refused(name, tmp_path):
+    """DESIGN.md's name pattern admits "." and "..": as members `materials/../p6_index.npy` they
+    would leave the folder when the archive is unpacked, so reader and writer refuse them."""
+    mset = random_material_set(1, materials={"first": (3, 2)})
+    mat = mset.materials.pop("first")
+    mat.name = name
+    mset.materials[name] = mat
+    with pytest.raises(MLVQFormatError, match="not be '.' or '..'"):
+        mset.write(tmp_path / "dots.mlvq")
+    assert not (tmp_path / "dots.mlvq").exists()
