@@ -4,8 +4,8 @@ For each preset and batch size it measures, in one run:
 - the kernel's rate (device time from OpenCL profiling) and the end-to-end `evaluate` rate
   (host copies included);
 - the float32 NumPy reference on the same material (the speed baseline);
-- limits of this machine for the same work: `tree_gather`, the decode's 55 dependent random
-  reads per row into a table of the codebooks' size with no arithmetic (memory-bound limit);
+- limits of this machine for the same work: `tree_gather`, the decode's 55 dependent reads per
+  row through the same resident codebooks with the arithmetic taken out (memory-bound limit);
   `stream`, the decode's 36 bytes of input/output per row; and the decode itself on a material
   small enough to stay in L1 (compute-bound limit).
 It prints a table and writes JSON (`--json`); `--previous OLD.json` adds a column comparing with
@@ -48,22 +48,20 @@ def _best_seconds(fn, repeats: int) -> float:
 
 
 class Limits:
-    """The limit kernels of bench/cl/limits.cl on one device."""
+    """The limit kernels of bench/cl/limits.cl, over an evaluator's own resident codebooks."""
 
-    def __init__(self, device: Device, table_bytes: int, rows_per_item: int):
+    def __init__(self, kernel: OpenCLEvaluator):
+        device = self.device = kernel.device
         cl = device.cl
-        self.device = device
-        self.rows_per_item = rows_per_item
+        options = [f"-D{k}={v}" for k, v in kernel.defines("standard").items()]
         source = (resources.files("mlvq.bench") / "cl" / "limits.cl").read_text()
-        program = cl.Program(device.context, source).build(
-            options=["-I", str(CL_DIR), f"-DVW={rows_per_item}"])
+        program = cl.Program(device.context, source).build(options=options + ["-I", str(CL_DIR)])
         self.tree = cl.Kernel(program, "tree_gather")
         self.stream = cl.Kernel(program, "stream")
-        words = max(table_bytes // 4, 1024)
-        table = np.random.default_rng(0).integers(0, 1 << 32, words, dtype=np.uint32)
-        self.table = device.buffer(table, "limit table")
-        self.last = np.uint32(words - 1)  # the last word is only ever a neighbour
-        self.table_bytes = table.nbytes
+        self.codebooks = kernel.codebook_buffers("standard")
+        self.texels = sum(m.width * m.height for m in kernel.materials.materials.values())
+        self.rows_per_item = kernel.rows_per_item
+        self.table_bytes = kernel.resident_bytes
 
     def rate(self, kernel: str, rows: int, repeats: int) -> float:
         cl, q = self.device.cl, self.device.queue
@@ -71,7 +69,7 @@ class Limits:
         out = cl.Buffer(self.device.context, mf.WRITE_ONLY, rows * 12)
         items = rows
         if kernel == "tree":
-            self.tree.set_args(self.table, self.last, np.uint32(rows), out)
+            self.tree.set_args(np.uint32(rows), np.uint32(self.texels), out, *self.codebooks)
             kern = self.tree
             items = -(-rows // self.rows_per_item)
         else:
@@ -80,8 +78,11 @@ class Limits:
             self.stream.set_args(coords, np.uint32(rows), out)
             kern = self.stream
 
+        local = self.device.local_size  # as the decode is launched
+        size = items if local is None else -(-items // local) * local
+
         def launch():
-            cl.enqueue_nd_range_kernel(q, kern, (items,), None).wait()
+            cl.enqueue_nd_range_kernel(q, kern, (size,), None if local is None else (local,)).wait()
 
         seconds = _best_seconds(launch, repeats)
         out.release()
@@ -101,7 +102,8 @@ def run(batches=DEFAULT_BATCHES, presets=tuple(PRESETS), patterns=tuple(PATTERNS
     kernel = OpenCLEvaluator(mset, device)
     compute = OpenCLEvaluator(tiny, device)
     reference = ReferenceEvaluator(mset, np.float32)
-    limits = Limits(device, kernel.resident_bytes, kernel.rows_per_item)
+    float_layout_bytes = kernel.resident_bytes  # before a compact preset adds its layout
+    limits = Limits(kernel)
 
     top = max(batches)
     limit_rows = min(top, 2_000_000)
@@ -143,7 +145,7 @@ def run(batches=DEFAULT_BATCHES, presets=tuple(PRESETS), patterns=tuple(PATTERNS
     result = {
         "benchmark": "kernel", "device": device.name, "host": platform.node(),
         "cpu": platform.processor() or platform.machine(),
-        "material": {"codebook_bytes": mset.nbytes, "device_bytes": kernel.resident_bytes,
+        "material": {"codebook_bytes": mset.nbytes, "device_bytes": float_layout_bytes,
                      "grid": grid.to_json(), "texels": [256, 256]},
         "limits": {"tree_gather_Mps": tree_rate / 1e6, "stream_Mps": stream_rate / 1e6,
                    "stream_GBps": stream_rate * 36 / 1e9, "table_bytes": limits.table_bytes},
@@ -158,8 +160,8 @@ def print_table(result: dict) -> None:
     m, lim = result["material"], result["limits"]
     print(f"device: {result['device']}")
     print(f"material: {m['codebook_bytes'] / 2**20:.1f} MiB of codebooks "
-          f"({m['device_bytes'] / 2**20:.1f} MiB in the device layout), 256 x 256 texels")
-    print(f"limits: tree-gather (55 dependent random reads/row over {lim['table_bytes'] >> 20} MiB) "
+          f"({m['device_bytes'] / 2**20:.1f} MiB in the float32 device layout), 256 x 256 texels")
+    print(f"limits: tree-gather (the decode's 55 reads/row through its {lim['table_bytes'] >> 20} MiB, no arithmetic) "
           f"{lim['tree_gather_Mps']:.1f} M rows/s; stream (36 B/row) {lim['stream_Mps']:.0f} M rows/s "
           f"= {lim['stream_GBps']:.1f} GB/s")
     head = (f"{'pattern':7s} {'preset':9s} {'batch':>9s} {'kernel M/s':>10s} {'e2e M/s':>8s} {'numpy M/s':>9s} "

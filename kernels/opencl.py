@@ -327,9 +327,19 @@ class OpenCLEvaluator:
         self._kernel(preset, layout)
         self._resident(preset.compact)
 
+    def defines(self, quality: str = "standard", layout: str = pm.ANGLES) -> dict[str, str]:
+        """The build-time defines of the kernel for (quality, layout) on this set."""
+        return {**self._defines, **_preset_defines(get_preset(quality), layout),
+                "VW": str(self.rows_per_item)}
+
+    def codebook_buffers(self, quality: str = "standard") -> list[Any]:
+        """The resident buffers the kernel reads for `quality`, in its argument order after
+        P6 (for kernels that walk the same codebooks, such as bench's limits)."""
+        b = self._resident(get_preset(quality).compact)
+        return [b["p6"], *(b[k] for k in KERNEL_ARRAYS)]
+
     def _kernel(self, preset: Preset, layout: str):
-        return self.device.kernel({**self._defines, **_preset_defines(preset, layout),
-                                   "VW": str(self.rows_per_item)})
+        return self.device.kernel(self.defines(preset.name, layout))
 
     # -- evaluation ----------------------------------------------------------------------------
     def evaluate(self, material: str, coords: np.ndarray, quality: str = "standard",

@@ -1,15 +1,14 @@
-/* Machine limits for the decode's memory traffic, measured in the decode's own form (VW rows
- * per work-item, the gathers of kernels/cl/simd.h).
+/* Machine limits for the decode's memory traffic, measured in the decode's own form.
  *
- * tree_gather: per row the same tree of dependent reads as a `standard` decode in the device
- * layout (1 P6 -> 2 P4 -> 4 P3 -> 8 P2 + 8 I2 -> 16 P1 + 16 I1C: 55 reads over 5 dependent
- * levels, sample pairs adjacent as in a codebook row, each level's reads issued together as the
- * decode issues them) into a random table of the codebooks' size, with no arithmetic but address
- * hashing: what memory allows the decode.
+ * tree_gather: the decode with its arithmetic taken out. It walks the evaluator's own resident
+ * codebooks (the same buffers, the same chains of indices, through the loaders of
+ * kernels/cl/layout.h, VW rows per work-item, each level's reads issued together), with the
+ * texel and the grid positions drawn from a hash instead of computed from coordinates: 55 reads
+ * a `standard` row over 5 dependent levels. Its rate is what memory allows the decode.
  *
  * stream: read 6 floats and write 3 per row, the decode's own input/output traffic.
  */
-#include "simd.h"
+#include "layout.h"
 
 inline uintV hash_u32(uintV x)
 {
@@ -17,33 +16,53 @@ inline uintV hash_u32(uintV x)
     return x;
 }
 
-/* a random word r to a place in [0, last) and its neighbour k after it */
-#define AT(r, k) (mul_hi((r), last) + (k))
+/* a random sample index in [0, n) from a hash */
+#define DRAW(h, n) mul_hi(h, (uint)(n))
 
-__kernel void tree_gather(__global const uint *restrict table, const uint last,
-                          const uint n_rows, __global float *restrict out)
+__kernel void tree_gather(const uint n_rows, const uint n_texels, __global float *restrict out,
+                          __global const p6_t *restrict p6, __global const p4_t *restrict p4,
+                          __global const p3_t *restrict p3, __global const p2_t *restrict p2,
+                          __global const p1_t *restrict p1, __global const i2_t *restrict i2,
+                          __global const i1c_t *restrict i1c)
 {
     const uint first = get_global_id(0) * VW;
     if (first >= n_rows) return;
     const uintV row = first + LANE_IDS;
     const intV m = row < n_rows;
-    /* breadth first, as the decode: each level's reads are issued together */
-    const uintV e6 = gather_u(table, AT(hash_u32(row), 0), m);
-    uintV e4[2], e3[4], l[8], ch[8];
-    for (uint p = 0; p < 2; ++p) e4[p] = gather_u(table, AT(e6, p), m);
-    for (uint k = 0; k < 4; ++k) e3[k] = gather_u(table, AT(e4[k >> 1], k & 1), m);
-    for (uint k = 0; k < 8; ++k) {
-        l[k] = gather_u(table, AT(e3[k >> 1], k & 1), m);
-        ch[k] = gather_u(table, AT(e3[k >> 1] ^ 0x5bd1e995U, k & 1), m);
+    const uintV h = hash_u32(row);
+    const uintV phi0 = DRAW(hash_u32(h + 1u), N_PHI);
+    const uintV phi[2] = {phi0, select(phi0 + 1u, (uintV)(0u), phi0 + 1u == N_PHI)};
+    const uintV theta = DRAW(hash_u32(h + 2u), N_THETA - 1);
+    const uintV alpha = DRAW(hash_u32(h + 3u), N_ALPHA - 1);
+    const uintV beta = DRAW(hash_u32(h + 4u), N_BETA - 1);
+    floatV acc = 0.0f, s;
+
+    uintV p4_row, p3_row[2], p2_row[4], i2_row[4], p1_row[8], i1_row[8];
+    load_p6(p6, DRAW(h, n_texels), m, &p4_row, &s);
+    acc += s;
+    for (int p = 0; p < 2; ++p) {
+        load_p4(p4, p4_row + phi[p], m, &p3_row[p], &s);
+        acc += s;
     }
-    uintV acc = 0u;
-    for (uint k = 0; k < 16; ++k)
-        acc += gather_u(table, AT(l[k >> 1], k & 1), m) + gather_u(table, AT(ch[k >> 1], k & 1), m);
-    const floatV v = convert_floatV(acc);
+    for (int k = 0; k < 4; ++k) {
+        load_p3(p3, p3_row[k >> 1] + theta + (k & 1), m, &p2_row[k], &i2_row[k], &s);
+        acc += s;
+    }
+    for (int k = 0; k < 8; ++k) {
+        load_p2(p2, p2_row[k >> 1] + alpha + (k & 1), m, &p1_row[k], &s);
+        i1_row[k] = load_i2(i2, i2_row[k >> 1] + alpha + (k & 1), m);
+        acc += s;
+    }
+    for (int k = 0; k < 16; ++k) {
+        floatV c1, c2;
+        acc += load_p1(p1, p1_row[k >> 1] + beta + (k & 1), m);
+        load_i1c(i1c, i1_row[k >> 1] + beta + (k & 1), m, &c1, &c2);
+        acc += c1 + c2;
+    }
 #if VW == 1
-    out[first] = v;
+    out[first] = acc;
 #else
-#define STORE_LANE(l) if (first + 0x##l < n_rows) out[first + 0x##l] = v.s##l;
+#define STORE_LANE(l) if (first + 0x##l < n_rows) out[first + 0x##l] = acc.s##l;
     LANES(STORE_LANE)
 #endif
 }
