@@ -3,7 +3,8 @@
 Table 1, for each quality preset on a real material (the embedded default unless `--material`):
 the kernel's rate, its float32 error against the float64 reference of the same preset (what the
 device's arithmetic costs), and the preset's error against the float64 `full` decode (what the
-preset's shortcuts cost). Errors are relative RMSE (over the batch's RMS value) and the largest
+preset's shortcuts cost) and against the float64 `standard` decode (the papers' decode; for
+`half`, what float16 storage costs). Errors are relative RMSE (over the batch's RMS value) and the largest
 row error over the batch's largest value.
 
 Table 2, stress test: for every hard input class of `mlvq.testing.hard_coords` (poles, grazing,
@@ -50,6 +51,7 @@ def run(material_path: Path, rows: int, device_spec=None) -> dict:
         coords = make(rows, seed=7)
         for name in mset.materials:
             best = reference.evaluate(name, coords, "full")
+            papers = reference.evaluate(name, coords, "standard")
             for preset in PRESETS:
                 got = kernel.evaluate(name, coords, preset)
                 seconds = []
@@ -64,7 +66,8 @@ def run(material_path: Path, rows: int, device_spec=None) -> dict:
                     "kernel_Mps": rows / min(seconds) / 1e6,
                     "numpy_f64_Mps": rows / ref_seconds / 1e6,
                     "float32_vs_float64": errors(got, own),
-                    "preset_vs_full_float64": errors(got, best)})
+                    "preset_vs_full_float64": errors(got, best),
+                    "preset_vs_standard_float64": errors(got, papers)})
     stability = []
     first = next(iter(mset.materials.values()))
     for label, coords in hard_coords(mset.grid, first.width, first.height, n=2000).items():
@@ -82,14 +85,16 @@ def run(material_path: Path, rows: int, device_spec=None) -> dict:
 def print_tables(result: dict) -> None:
     print(f"device: {result['device']}; material: {result['material']}; {result['rows']:,d} rows")
     head = (f"{'pattern':7s} {'material':12s} {'preset':9s} {'kernel M/s':>10s} {'numpy64 M/s':>11s} "
-            f"{'f32 rmse':>9s} {'f32 max':>9s} {'vs full rmse':>12s} {'vs full max':>11s}")
+            f"{'f32 rmse':>9s} {'f32 max':>9s} {'vs full rmse':>12s} {'vs full max':>11s} "
+            f"{'vs std rmse':>11s}")
     print(head)
     print("-" * len(head))
     for r in result["speed_error"]:
         a, b = r["float32_vs_float64"], r["preset_vs_full_float64"]
+        c = r["preset_vs_standard_float64"]
         print(f"{r['pattern']:7s} {r['material'][:12]:12s} {r['preset']:9s} {r['kernel_Mps']:>10.2f} "
               f"{r['numpy_f64_Mps']:>11.3f} {a['rel_rmse']:>9.1e} {a['max_row_over_max']:>9.1e} "
-              f"{b['rel_rmse']:>12.2e} {b['max_row_over_max']:>11.2e}")
+              f"{b['rel_rmse']:>12.2e} {b['max_row_over_max']:>11.2e} {c['rel_rmse']:>11.2e}")
     print()
     print("stability: kernel (float32) vs float64 reference on hard inputs, worst over the presets")
     worst: dict[tuple[str, str], dict[str, float]] = {}
