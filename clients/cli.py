@@ -26,10 +26,21 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--quality", help="quality preset (server default if unset)")
     parser.add_argument("--layout", choices=["angles", "vectors"], default=None,
                         help="coordinate layout (default: from the width of --coords)")
+    add_connection_arguments(parser)
+
+
+def add_connection_arguments(parser: argparse.ArgumentParser) -> None:
+    """How a command talks to servers: token, chunking, requests in flight (the client and
+    the renderer share them)."""
     parser.add_argument("--token", default=os.environ.get("MLVQ_TOKEN"),
                         help="bearer token (env MLVQ_TOKEN)")
     parser.add_argument("--chunk-rows", type=int, default=1 << 18, help="rows per request")
     parser.add_argument("--concurrency", type=int, default=4, help="requests in flight")
+
+
+def urls_from(args: argparse.Namespace) -> list[str]:
+    """--url values, else $MLVQ_URL (comma-separated)."""
+    return args.url or [u for u in os.environ.get("MLVQ_URL", "").split(",") if u]
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -41,8 +52,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    urls = args.url or [u for u in os.environ.get("MLVQ_URL", "").split(",") if u] \
-        or ["http://127.0.0.1:8000"]
+    urls = urls_from(args) or ["http://127.0.0.1:8000"]
     coords = np.load(args.coords, allow_pickle=False)
     layout = args.layout or ("vectors" if coords.ndim == 2 and coords.shape[1] == 8 else "angles")
     mask = np.load(args.mask, allow_pickle=False) if args.mask else None

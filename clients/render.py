@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import argparse
 import logging
-import os
 import sys
 import time
 from dataclasses import dataclass
@@ -32,6 +31,7 @@ import numpy as np
 
 from mlvq.clients.scene import (Scene, SceneError, Surface, default_scene_json, dot, load_scene,
                                 parse_scene)
+from mlvq.clients.cli import add_connection_arguments, urls_from
 from mlvq.errors import MLVQError
 
 logger = logging.getLogger(__name__)
@@ -359,10 +359,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--exposure", type=float, default=0.0, help="PNG exposure in stops")
     parser.add_argument("--aov", action="append", default=[], choices=AOVS,
                         help="extra EXR channels: hit mask, uv, object id (repeatable)")
-    parser.add_argument("--token", default=os.environ.get("MLVQ_TOKEN"),
-                        help="bearer token for the service (env MLVQ_TOKEN)")
-    parser.add_argument("--chunk-rows", type=int, default=1 << 18, help="rows per request")
-    parser.add_argument("--concurrency", type=int, default=4, help="requests in flight")
+    add_connection_arguments(parser)
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -374,7 +371,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def open_backend(args: argparse.Namespace) -> Backend:
-    urls = args.url or [u for u in os.environ.get("MLVQ_URL", "").split(",") if u]
+    urls = urls_from(args)
     if urls and not args.local:
         return ServiceBackend(urls, token=args.token, chunk_rows=args.chunk_rows,
                               concurrency=args.concurrency)
