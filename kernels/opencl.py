@@ -1,7 +1,7 @@
 """The OpenCL evaluator: codebooks resident on one device, one kernel dispatch per batch.
 
 `Device` owns the context, the queue, the compiled programs and the bytes allocated on the
-device. `OpenCLEvaluator` uploads one `MaterialSet` in the kernel's layout (see cl/decode.cl)
+device. `OpenCLEvaluator` uploads one `MaterialSet` in the kernel's layout (see cl/layout.h)
 and evaluates batches of rows with the same interface as `ReferenceEvaluator`.
 
 Environment switches: PYOPENCL_CTX picks the device (as in pyopencl); MLVQ_CL_DEBUG=1 finishes the
@@ -205,7 +205,7 @@ class _Placed:
 
 
 def device_layout(mset: MaterialSet) -> tuple[dict[str, np.ndarray], dict[str, _Placed]]:
-    """The arrays of cl/decode.cl's layout, and each material's place in the P6 array."""
+    """The arrays of cl/layout.h's float32 layout, and each material's place in the P6 array."""
     g = mset.grid
     bits = lambda a: np.ascontiguousarray(a, np.float32).view(np.uint32)  # noqa: E731
     p3 = np.zeros((mset.p3_index.size, 4), np.uint32)
