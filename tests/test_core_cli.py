@@ -127,3 +127,19 @@ def test_device_from_the_environment(monkeypatch):
     monkeypatch.setenv("MLVQ_DEVICE", "no-such-gpu")
     with pytest.raises(DeviceUnavailable, match="no-such-gpu"):
         opencl.Device()
+
+
+def test_a_subcommand_whose_extra_is_missing_says_which_to_install(monkeypatch, capsys):
+    import builtins
+    real_import = builtins.__import__
+
+    def no_uvicorn(name, *args, **kwargs):
+        if name == "uvicorn" or name.startswith("uvicorn."):
+            raise ModuleNotFoundError(f"No module named {name!r}", name=name)
+        return real_import(name, *args, **kwargs)
+
+    monkeypatch.setattr(builtins, "__import__", no_uvicorn)
+    monkeypatch.delitem(sys.modules, "mlvq.service.server", raising=False)
+    assert main(["serve", "--port", "1"]) == 1
+    err = capsys.readouterr().err
+    assert "needs the Python package 'uvicorn'" in err and "mlvq[service]" in err
