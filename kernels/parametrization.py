@@ -5,9 +5,9 @@ header `cl/parametrization.h` is the same function line for line, in float32. Ev
 arrays of one dtype (float32 or float64) and returns that dtype.
 
 Stable forms used here and in the kernel (never a division by cos(beta), never acos of a ratio):
-- d = phi_i - phi_v is kept exact as d_hi + d_lo (two-difference), and `cos d ~ cos d_hi -
-  sin d_hi * d_lo`, so cos d and sin d stay accurate relative to themselves near their zeros
-  (where alpha's sign decides between -pi/2 and +pi/2 at grazing light) and for huge phi;
+- d = phi_i - phi_v is kept exact as d_hi + d_lo (two-difference), and cos d, sin d formed by
+  angle addition from d_hi and d_lo, so they stay accurate relative to themselves near their
+  zeros (where alpha's sign decides between -pi/2 and +pi/2 at grazing light) and for huge phi;
 - `alpha = atan2(-a, c)` with `c = max(cos theta_i, 0)` (theta clamped to [0, pi/2]);
 - `beta = atan2(b, hypot(a, c))`, equal to `asin(clamp(b))` for a unit vector but well
   conditioned at beta = +-pi/2, where asin's derivative is infinite; and independent of |w|,
@@ -81,8 +81,10 @@ def onion_abc(theta_i: np.ndarray, phi_i: np.ndarray, phi_v: np.ndarray):
     """(a, b, c) of section 2 for the angles layout, theta_i already clamped to [0, pi/2]."""
     d_hi, d_lo = two_difference(phi_i, phi_v)
     cos_dh, sin_dh = np.cos(d_hi), np.sin(d_hi)
+    cos_dl, sin_dl = np.cos(d_lo), np.sin(d_lo)
     sin_ti = np.sin(theta_i)
-    return (sin_ti * (cos_dh - sin_dh * d_lo), sin_ti * (sin_dh + cos_dh * d_lo),
+    return (sin_ti * (cos_dh * cos_dl - sin_dh * sin_dl),
+            sin_ti * (sin_dh * cos_dl + cos_dh * sin_dl),
             np.maximum(np.cos(theta_i), np.zeros((), theta_i.dtype)))
 
 

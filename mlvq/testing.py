@@ -138,6 +138,10 @@ def hard_coords(grid: Grid, width: int, height: int, n: int = 64, seed: int = 0)
     cases["phi_v next to 2pi"] = c
     c = base(); c[:, 3] += rng.choice([-1, 1], n) * rng.uniform(50, 2000, n)
     c[:, 5] += rng.choice([-1, 1], n) * rng.uniform(50, 2000, n); cases["phi far outside [0, 2pi)"] = c
+    c = base()
+    for k in (3, 5):  # magnitudes from 1e3 to near float32's largest
+        c[:, k] = rng.choice([-1, 1], n) * 10.0 ** rng.uniform(3, 38.5, n)
+    cases["phi huge (1e3 to 3e38)"] = c
     kt = rng.integers(0, grid.n_theta, n)
     c = base(); c[:, 4] = (kt * (np.pi / 2 / (grid.n_theta - 1))).astype(f32); cases["theta_v on grid samples"] = c
     c = base(); c[:, 0] -= 7; c[:, 1] -= 11; cases["u, v negative"] = c

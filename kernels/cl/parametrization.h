@@ -29,6 +29,20 @@ inline floatV wrap_unit(floatV x)
     return select(f, (floatV)(0x1.fffffep-1f), f >= 1.0f);
 }
 
+/* An angle past 1e8 rad, where float pairs run out of digits (and a difference of two can
+ * overflow), brought into [-pi, pi] through sincos, whose range reduction is exact at any
+ * magnitude; smaller angles are left as they are, exact. */
+inline floatV reduce_huge(floatV x)
+{
+    const intV huge = fabs(x) > 1e8f;
+    if (ANY(huge)) {
+        floatV c;
+        const floatV s = sincos(x, &c);
+        x = select(x, atan2(s, c), huge);
+    }
+    return x;
+}
+
 /* alpha and the beta axis from (a, b, c) with a^2 + b^2 + c^2 = 1 (up to rounding). */
 inline void alpha_beta(floatV a, floatV b, floatV c, onion_t *q)
 {
@@ -99,13 +113,14 @@ inline void load_query(const floatV *x, onion_t *q)
 #else
 #define ROW_WIDTH 6
 /* (u, v, theta_i, phi_i, theta_v, phi_v). d = phi_i - phi_v is kept exact as d_hi + d_lo
- * (two-difference), so cos d and sin d stay accurate relative to themselves near their zeros
- * (the onion's pole at beta = +-pi/2) and for huge phi. */
+ * (two-difference) and its sine and cosine formed by angle addition, so they stay accurate
+ * relative to themselves near their zeros (the onion's pole at beta = +-pi/2) and for huge phi. */
 inline void load_query(const floatV *x, onion_t *q)
 {
-    const floatV ti = x[2], pi = x[3], tv = x[4], pv = x[5];
-    q->valid = isfinite(x[0]) & isfinite(x[1]) & isfinite(ti) & isfinite(pi) & isfinite(tv)
-               & isfinite(pv) & (ti >= 0.0f) & (tv >= 0.0f);
+    const floatV ti = x[2], tv = x[4];
+    const floatV pi = reduce_huge(x[3]), pv = reduce_huge(x[5]);
+    q->valid = isfinite(x[0]) & isfinite(x[1]) & isfinite(ti) & isfinite(x[3]) & isfinite(tv)
+               & isfinite(x[5]) & (ti >= 0.0f) & (tv >= 0.0f);
     q->visible = q->valid & (ti <= HORIZON_THETA) & (tv <= HORIZON_THETA);
     q->u = x[0];
     q->v = x[1];
@@ -117,8 +132,12 @@ inline void load_query(const floatV *x, onion_t *q)
     const floatV back = d_hi - pi;
     const floatV d_lo = (pi - (d_hi - back)) - (pv + back);
     const floatV sin_dh = sincos(d_hi, &cos_dh);
-    alpha_beta(sin_ti * (cos_dh - sin_dh * d_lo), sin_ti * (sin_dh + cos_dh * d_lo),
-               fmax(cos_ti, 0.0f), q);
+    /* d_lo is below 1e-6 for angles under 8 rad, where two Taylor terms are exact to 1e-19;
+     * it reaches 0.5 for |d| near 2^24, where sincos is needed */
+    floatV sin_dl = d_lo, cos_dl = 1.0f - 0.5f * d_lo * d_lo;
+    if (ANY(fabs(d_lo) > 1e-3f)) sin_dl = sincos(d_lo, &cos_dl);
+    alpha_beta(sin_ti * (cos_dh * cos_dl - sin_dh * sin_dl),
+               sin_ti * (sin_dh * cos_dl + cos_dh * sin_dl), fmax(cos_ti, 0.0f), q);
 }
 #endif
 
@@ -146,22 +165,22 @@ inline taps_t taps_linear(floatV t, uint n, int nearest)
 }
 
 /* Any angle phi on the cyclic grid k * 2pi / N_PHI. t = phi * N_PHI / 2pi is formed as an
- * exact product plus its rounding error (fma), so a huge phi keeps its fraction. */
+ * exact product plus its rounding error (fma), so a large phi keeps its fraction. */
 inline taps_t taps_cyclic(floatV phi, int nearest)
 {
+    phi = reduce_huge(phi);
     const floatV p = phi * PHI_SCALE_HI;
     const floatV err = fma(phi, (floatV)(PHI_SCALE_HI), -p) + phi * PHI_SCALE_LO;
-    floatV f = floor(p);
+    const floatV f = floor(p);
     floatV w = (p - f) + err;                   /* p - f is exact */
-    f = select(f, f - 1.0f, w < 0.0f);
-    w = select(w, w + 1.0f, w < 0.0f);
-    f = select(f, f + 1.0f, w >= 1.0f);
-    w = select(w, w - 1.0f, w >= 1.0f);
-    /* |f| < 2^24 here for any |phi| < 2^24 / N_PHI; the index is f modulo N_PHI */
-    intV k = convert_intV(f) % (int)N_PHI;
-    k = select(k, k + (int)N_PHI, k < 0);
+    const floatV carry = floor(w);              /* err can pass 1 once p's ulp is 2 or more */
+    w -= carry;
+    /* the sample index: f (an integer-valued float, exact) modulo N_PHI, plus the carry, all
+     * in small exact floats, so no conversion ever sees a huge value */
+    floatV k = fmod(f, (float)N_PHI) + carry;
+    k -= (float)N_PHI * floor(k / (float)N_PHI);
     taps_t r;
-    r.i0 = convert_uintV(k);
+    r.i0 = min(convert_uintV(k), (uintV)(N_PHI - 1));
     r.i1 = select(r.i0 + 1, (uintV)(0u), convert_uintV(r.i0 + 1 == N_PHI));
     r.w = w;
     if (nearest) {
