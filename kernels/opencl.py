@@ -104,10 +104,11 @@ class Device:
         # reads); GPUs one row per lane.
         is_gpu = bool(self.device.type & cl.device_type.GPU)
         self.rows_per_item = int(os.environ.get("MLVQ_ROWS_PER_ITEM", 1 if is_gpu else 8))
-        # An explicit work-group size on CPUs: left to itself PoCL picks groups of thousands of
+        # An explicit work-group size: left to itself PoCL picks groups of thousands of
         # work-items for large batches, and its per-group private copies of the vector
-        # kernel's arrays then overflow its worker threads' stacks (a segfault at full quality).
-        self.local_size = None if is_gpu else 64
+        # kernel's arrays then overflow its worker threads' stacks (a segfault at full
+        # quality); a GPU left to itself may pick tiny groups for row counts without divisors.
+        self.local_size = 128 if is_gpu else 64
         self.max_alloc = int(self.device.max_mem_alloc_size)
         self.global_mem = int(self.device.global_mem_size)
         self.allocated_bytes = 0
@@ -159,13 +160,16 @@ def _common_defines(mset: MaterialSet) -> dict[str, str]:
          "N_BETA": str(g.n_beta), "BETA_SINE": str(int(g.beta_spacing == "sine")),
          "COLOR_YUV": str(int(mset.color_model == "yuv")),
          "HORIZON_THETA": _f32_literal(pm.horizon_limit(np.float32)),
-         "HORIZON_EPS": _f32_literal(pm.HORIZON_EPS), "POLE_EPS": _f32_literal(pm.POLE_EPS),
+
          "KR_CR": _f32_literal(colour.KR_CR), "KG_CB": _f32_literal(colour.KG_CB),
          "KG_CR": _f32_literal(colour.KG_CR), "KB_CB": _f32_literal(colour.KB_CB),
          "YUV_V_MIN": _f32_literal(colour.V_MIN)}
-    scale = g.n_phi / pm.TWO_PI  # N_PHI / 2pi as hi + lo, for taps_cyclic's exact product
-    d["PHI_SCALE_HI"] = _f32_literal(scale)
-    d["PHI_SCALE_LO"] = _f32_literal(scale - float(np.float32(scale)))
+    # float pairs (hi + lo) for the kernel's exact products and comparisons
+    for name, value in (("PHI_SCALE", g.n_phi / pm.TWO_PI),
+                        ("HORIZON_SLOPE2", pm.HORIZON_EPS ** 2 / (1 - pm.HORIZON_EPS ** 2)),
+                        ("POLE_SLOPE2", pm.POLE_EPS ** 2 / (1 - pm.POLE_EPS ** 2))):
+        d[f"{name}_HI"] = _f32_literal(value)
+        d[f"{name}_LO"] = _f32_literal(value - float(np.float32(value)))
     for r, row in enumerate("RGB"):
         for k in range(3):
             d[f"XYZ_{row}{k}"] = _f32_literal(colour.XYZ_TO_RGB[r, k])
@@ -258,6 +262,7 @@ def compact_layout(mset: MaterialSet) -> dict[str, np.ndarray]:
 
 KERNEL_ARRAYS = ("p4", "p3", "p2", "p1", "i2", "i1c")
 ROWS_PER_ITEM = (1, 4, 8, 16)  # the kernel's VW (cl/simd.h)
+IO_KEEP_BYTES = 128 << 20  # coordinate/result buffers up to this size stay for the next batch
 
 
 class OpenCLEvaluator:
@@ -318,7 +323,9 @@ class OpenCLEvaluator:
         return buf
 
     def max_rows_per_dispatch(self, layout: str = pm.ANGLES) -> int:
-        return self.device.max_alloc // (4 * pm.LAYOUT_WIDTH[layout])
+        """Rows one dispatch takes: the coordinates fit one allocation, and row indices fit the
+        kernel's 32-bit arithmetic."""
+        return min(self.device.max_alloc // (4 * pm.LAYOUT_WIDTH[layout]), (1 << 31) // 16)
 
     def prepare(self, quality: str = "standard", layout: str = pm.ANGLES) -> None:
         """Build the kernel for (quality, layout), and upload its layout, ahead of the first
@@ -388,6 +395,10 @@ class OpenCLEvaluator:
             queue.finish()
         cl.enqueue_copy(queue, out, obuf, is_blocking=True)
         t1 = time.perf_counter()
+        for name, buf in list(self._io.items()):  # one huge batch must not pin its buffers
+            if buf.size > IO_KEEP_BYTES:
+                self.device.free(buf)
+                del self._io[name]
         timing = {"rows": float(n), "seconds": t1 - t0}
         if self.device.profiling:
             timing["kernel_seconds"] = (event.profile.end - event.profile.start) * 1e-9

@@ -221,3 +221,47 @@ def test_half_preset_refuses_what_float16_cannot_hold(device):
     loud.p4_scale[0, 0] = 1e5
     with pytest.raises(InvalidInput, match="p4_scale.npy: 100000 is beyond float16"):
         OpenCLEvaluator(loud, device).evaluate("first", random_coords(10), "half")
+
+
+def test_huge_batches_do_not_pin_their_buffers(device):
+    from mlvq.kernels.opencl import IO_KEEP_BYTES
+    kernel = OpenCLEvaluator(random_material_set(8), device)
+    rows = IO_KEEP_BYTES // 24 + 1000
+    before = device.allocated_bytes
+    kernel.evaluate("first", random_coords(rows, seed=4))
+    assert device.allocated_bytes - before < IO_KEEP_BYTES  # the coordinate buffer went back
+    kernel.evaluate("first", random_coords(10, seed=4))
+    assert kernel.evaluate("first", random_coords(10, seed=4)).shape == (10, 3)
+    kernel.release()
+
+
+def test_vectors_layout_thresholds_are_decided_exactly(case):
+    """The horizon (z >= -1e-6 |w|) and pole (|w_xy| <= 1e-7 |w|) rules on vectors just either
+    side of them: float32 eps, or a rounded norm, would decide some of these the other way."""
+    name, mset, kernel, ref = case
+    rng = np.random.default_rng(5)
+    base = to_vectors(random_coords(400, seed=6))
+    # light z a few ulps either side of -1e-6 |w| for unit-ish horizontal parts
+    phi = rng.uniform(0, 2 * np.pi, 400)
+    z = np.float32(-1e-6) * (1 + rng.integers(-8, 9, 400) * np.float32(2 ** -23))
+    light = base.copy()
+    light[:, 2], light[:, 3], light[:, 4] = np.cos(phi), np.sin(phi), z
+    # view xy projection next to 1e-7 |w|
+    view = base.copy()
+    view[:, 5], view[:, 6], view[:, 7] = 0, np.float32(1e-7) * (1 + rng.integers(-8, 9, 400) * np.float32(2 ** -23)), 1
+    for label, rows in (("horizon", light), ("pole", view)):
+        assert_matches_reference(kernel.evaluate("first", rows, "standard", "vectors"),
+                                 ref.evaluate("first", rows, "standard", "vectors"),
+                                 f"{name}/{label}")
+
+
+@pytest.mark.parametrize("width, height", [(50_000, 1), (1, 65_536)])
+def test_bilinear_weights_on_wide_textures(device, width, height):
+    mset = random_material_set(12, materials={"wide": (width, height)})
+    kernel = OpenCLEvaluator(mset, device)
+    coords = random_coords(20_000, seed=9)
+    coords[:, :2] = np.random.default_rng(3).uniform(-0.5, 1, (20_000, 2)).astype(np.float32)
+    assert_matches_reference(kernel.evaluate("wide", coords, "full"),
+                             ReferenceEvaluator(mset).evaluate("wide", coords, "full"),
+                             f"{width}x{height}")
+    kernel.release()

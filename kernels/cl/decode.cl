@@ -98,12 +98,9 @@ __kernel void mlvq_decode(__global const float *restrict coords, __global float 
         const taps_t tb = taps_linear(beta_position(&q), N_BETA, NEAREST_LIGHT);
 
 #if BILINEAR_TEXEL
-        const floatV s = wrap_unit(q.u) * (float)width - 0.5f, t = wrap_unit(q.v) * (float)height - 0.5f;
-        const floatV s0 = floor(s), t0 = floor(t);
-        const floatV ws = s - s0, wt = t - t0;
-        /* s0, t0 >= -1, so adding the size before the modulo keeps them non-negative */
-        const uintV i0 = convert_uintV(convert_intV(s0) + (int)width) % width, i1 = (i0 + 1) % width;
-        const uintV j0 = convert_uintV(convert_intV(t0) + (int)height) % height, j1 = (j0 + 1) % height;
+        floatV ws, wt;
+        const uintV i0 = bilinear_position(q.u, width, &ws), i1 = (i0 + 1) % width;
+        const uintV j0 = bilinear_position(q.v, height, &wt), j1 = (j0 + 1) % height;
         const uintV texel[TEXELS] = {j0 * width + i0, j0 * width + i1, j1 * width + i0, j1 * width + i1};
         const floatV texel_w[TEXELS] = {(1.0f - ws) * (1.0f - wt), ws * (1.0f - wt), (1.0f - ws) * wt, ws * wt};
 #else

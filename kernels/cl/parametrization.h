@@ -2,11 +2,16 @@
  *
  * The function of kernels/parametrization.py; see there for why each form is the stable one.
  * Build-time defines: N_PHI, N_THETA, N_ALPHA, N_BETA, BETA_SINE, LAYOUT_VECTORS,
- * HORIZON_THETA (largest float theta not below the horizon), HORIZON_EPS, POLE_EPS,
- * PHI_SCALE_HI + PHI_SCALE_LO (N_PHI / 2pi as a float pair).
+ * HORIZON_THETA (largest float theta not below the horizon), HORIZON_SLOPE2_HI/LO and
+ * POLE_SLOPE2_HI/LO (the eps^2 / (1 - eps^2) of the vectors layout's horizon and pole rules as
+ * float pairs), PHI_SCALE_HI + PHI_SCALE_LO (N_PHI / 2pi as a float pair).
  */
 #ifndef MLVQ_PARAMETRIZATION_H
 #define MLVQ_PARAMETRIZATION_H
+
+/* The exact forms below (two-differences, fma residuals, compensated dot products) rest on
+ * every product and sum being rounded as written: no contraction into fused multiply-adds. */
+#pragma OPENCL FP_CONTRACT OFF
 
 #include "simd.h"
 
@@ -69,6 +74,33 @@ inline floatV dot2(floatV a0, floatV b0, floatV a1, floatV b1)
     return s + (fma(a0, b0, -p) + fma(a1, b1, -q) + err);
 }
 
+/* Values as hi + lo float pairs, for comparisons that must be decided exactly. */
+typedef struct { floatV hi, lo; } pairV;
+
+inline pairV square(floatV x)
+{
+    pairV r;
+    r.hi = x * x;
+    r.lo = fma(x, x, -r.hi);
+    return r;
+}
+
+inline pairV sum_of_squares(floatV x, floatV y)
+{
+    const floatV p = x * x, q = y * y;
+    const floatV s = p + q, back = s - p;
+    pairV r;
+    r.hi = s;
+    r.lo = ((p - (s - back)) + (q - back)) + (fma(x, x, -p) + fma(y, y, -q));
+    return r;
+}
+
+/* a <= (k_hi + k_lo) * b for pairs a, b >= 0, on the exact residual of k_hi * b.hi */
+inline intV at_most(pairV a, float k_hi, float k_lo, pairV b)
+{
+    return fma((floatV)(k_hi), b.hi, -a.hi) + (k_hi * b.lo + k_lo * b.hi - a.lo) >= 0.0f;
+}
+
 /* w scaled by the power of two that brings |w| = n near 1: exact, unlike w / n. */
 inline void scale_exactly(floatV *x, floatV *y, floatV *z, floatV n)
 {
@@ -88,13 +120,18 @@ inline void load_query(const floatV *x, onion_t *q)
     const floatV ni = hypot(hypot(ix, iy), iz);
     const floatV nv = hypot(hypot(vx, vy), vz);
     q->valid = isfinite(x[0]) & isfinite(x[1]) & isfinite(ni) & isfinite(nv) & (ni > 0.0f) & (nv > 0.0f);
-    q->visible = q->valid & (iz >= -HORIZON_EPS * ni) & (vz >= -HORIZON_EPS * nv);
     q->u = x[0];
     q->v = x[1];
     scale_exactly(&ix, &iy, &iz, ni);
     scale_exactly(&vx, &vy, &vz, nv);
     const floatV rho = hypot(vx, vy);
-    const intV pole = rho <= POLE_EPS * hypot(rho, vz);
+    /* z >= -1e-6 |w| is z^2 <= k |w_xy|^2 for z < 0, with k = 1e-12 / (1 - 1e-12); the pole
+     * rule |w_xy| <= 1e-7 |w| is |w_xy|^2 <= k' z^2: decided exactly on float-pair squares, not
+     * with eps rounded to float or a rounded hypot */
+    q->visible = q->valid
+        & ((iz >= 0.0f) | at_most(square(iz), HORIZON_SLOPE2_HI, HORIZON_SLOPE2_LO, sum_of_squares(ix, iy)))
+        & ((vz >= 0.0f) | at_most(square(vz), HORIZON_SLOPE2_HI, HORIZON_SLOPE2_LO, sum_of_squares(vx, vy)));
+    const intV pole = at_most(sum_of_squares(vx, vy), POLE_SLOPE2_HI, POLE_SLOPE2_LO, square(vz));
     q->theta_v = fmin(atan2(rho, fmax(vz, 0.0f)), MLVQ_HALF_PI_F);
     q->phi_v = select(atan2(vy, vx), (floatV)(0.0f), pole);
     /* at the pole e = (1, 0): rho * a = wi.x, rho * b = wi.y with rho taken as 1 */
@@ -216,6 +253,26 @@ inline uintV texel_index(floatV u, uint size)
     f = select(f, f - 1.0f, fma(x, (floatV)(s), -f) < 0.0f);
     f = select(f, f + s, f < 0.0f);
     return min(convert_uintV(f), (uintV)(size - 1));
+}
+
+/* Bilinear texels: the lower texel of s = (u mod 1) * size - 0.5 and the weight of the upper,
+ * with s formed exactly as in texel_index (fma residual, u itself in (-0.5, 0)), so the weights
+ * keep their precision on wide textures. */
+inline uintV bilinear_position(floatV u, uint size, floatV *w)
+{
+    const float n = (float)size;
+    const intV small_negative = (u < 0.0f) & (u > -0.5f);
+    const floatV x = select(u - floor(u), u, small_negative);
+    const floatV p = x * n;
+    const floatV s = p - 0.5f;                    /* exact for |p| < 2^23 */
+    floatV s0 = floor(s);
+    floatV f = (s - s0) + fma(x, (floatV)(n), -p);
+    const floatV carry = floor(f);
+    f -= carry;
+    s0 += carry;
+    *w = f;
+    /* s0 >= -size / 2 - 2, so adding 2 * size keeps the modulo's argument non-negative */
+    return convert_uintV(convert_intV(s0) + 2 * (int)size) % size;
 }
 
 #endif
