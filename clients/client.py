@@ -17,7 +17,7 @@ import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
-from typing import Sequence
+from typing import Iterator, Sequence
 
 import httpx
 import numpy as np
@@ -28,6 +28,7 @@ logger = logging.getLogger(__name__)
 
 WIDTH = {"angles": 6, "vectors": 8}
 RETRY_STATUS = (429, 502, 503, 504)
+RAW = {"Content-Type": "application/octet-stream"}
 
 
 class EvaluateError(MLVQError):
@@ -91,6 +92,30 @@ class _Base:
         n = coords.shape[0]
         chunks = [(s, min(n, s + self.chunk_rows)) for s in range(0, n, self.chunk_rows)]
         return _Plan(rows, coords, chunks)
+
+    def _attempts(self) -> Iterator[tuple[int, str]]:
+        """(attempt, URL) for each try of one chunk, moving to the next server each time."""
+        k = self._first_url()
+        for attempt in range(self.retries + 1):
+            yield attempt, self.urls[(k + attempt) % len(self.urls)] + "/evaluate"
+
+    def _outcome(self, url: str, rows: int, response: httpx.Response | None,
+                 failure: Exception | None) -> np.ndarray | EvaluateError:
+        """One try's result: the rows, or the error worth retrying; an error not worth
+        retrying (4xx, a malformed answer) is raised. The sync and async loops share it."""
+        if failure is not None:
+            return EvaluateError(0, f"{url}: {type(failure).__name__}: {failure}")
+        if response.status_code == 200:
+            return self._decode(response, rows)
+        error = self._error(response)
+        if response.status_code not in RETRY_STATUS:
+            raise error
+        return error
+
+    def _materials(self, response: httpx.Response) -> list[dict]:
+        if response.status_code != 200:
+            raise self._error(response)
+        return response.json()["materials"]
 
     @staticmethod
     def _params(material: str, quality: str | None, layout: str) -> dict[str, str]:
@@ -163,10 +188,7 @@ class Client(_Base):
         self.http.close()
 
     def materials(self) -> list[dict]:
-        response = self.http.get(self.urls[self._first_url()] + "/materials")
-        if response.status_code != 200:
-            raise self._error(response)
-        return response.json()["materials"]
+        return self._materials(self.http.get(self.urls[self._first_url()] + "/materials"))
 
     def evaluate(self, material: str, coords: np.ndarray, *, quality: str | None = None,
                  layout: str = "angles", mask: np.ndarray | None = None) -> np.ndarray:
@@ -183,27 +205,21 @@ class Client(_Base):
         return self._assemble(plan, n, parts)
 
     def _send(self, params: dict[str, str], chunk: np.ndarray) -> np.ndarray:
-        k = self._first_url()
         body = chunk.tobytes()
-        for attempt in range(self.retries + 1):
-            url = self.urls[(k + attempt) % len(self.urls)] + "/evaluate"
-            response = None
+        for attempt, url in self._attempts():
+            response = failure = None
             try:
-                response = self.http.post(url, params=params, content=body,
-                                          headers={"Content-Type": "application/octet-stream"})
+                response = self.http.post(url, params=params, content=body, headers=RAW)
             except httpx.TransportError as exc:
-                last: EvaluateError = EvaluateError(0, f"{url}: {type(exc).__name__}: {exc}")
-            else:
-                if response.status_code == 200:
-                    return self._decode(response, chunk.shape[0])
-                last = self._error(response)
-                if response.status_code not in RETRY_STATUS:
-                    raise last
+                failure = exc
+            outcome = self._outcome(url, chunk.shape[0], response, failure)
+            if not isinstance(outcome, EvaluateError):
+                return outcome
             if attempt < self.retries:
                 delay = self._delay(attempt, response)
-                logger.info("retrying %d rows in %.3f s after: %s", chunk.shape[0], delay, last)
+                logger.info("retrying %d rows in %.3f s after: %s", chunk.shape[0], delay, outcome)
                 time.sleep(delay)
-        raise last
+        raise outcome
 
 
 class AsyncClient(_Base):
@@ -225,10 +241,7 @@ class AsyncClient(_Base):
         await self.http.aclose()
 
     async def materials(self) -> list[dict]:
-        response = await self.http.get(self.urls[self._first_url()] + "/materials")
-        if response.status_code != 200:
-            raise self._error(response)
-        return response.json()["materials"]
+        return self._materials(await self.http.get(self.urls[self._first_url()] + "/materials"))
 
     async def evaluate(self, material: str, coords: np.ndarray, *, quality: str | None = None,
                        layout: str = "angles", mask: np.ndarray | None = None) -> np.ndarray:
@@ -244,23 +257,18 @@ class AsyncClient(_Base):
         return self._assemble(plan, n, list(parts))
 
     async def _send(self, params: dict[str, str], chunk: np.ndarray) -> np.ndarray:
-        k = self._first_url()
         body = chunk.tobytes()
-        for attempt in range(self.retries + 1):
-            url = self.urls[(k + attempt) % len(self.urls)] + "/evaluate"
-            response = None
+        for attempt, url in self._attempts():
+            response = failure = None
             try:
-                response = await self.http.post(
-                    url, params=params, content=body,
-                    headers={"Content-Type": "application/octet-stream"})
+                response = await self.http.post(url, params=params, content=body, headers=RAW)
             except httpx.TransportError as exc:
-                last: EvaluateError = EvaluateError(0, f"{url}: {type(exc).__name__}: {exc}")
-            else:
-                if response.status_code == 200:
-                    return self._decode(response, chunk.shape[0])
-                last = self._error(response)
-                if response.status_code not in RETRY_STATUS:
-                    raise last
+                failure = exc
+            outcome = self._outcome(url, chunk.shape[0], response, failure)
+            if not isinstance(outcome, EvaluateError):
+                return outcome
             if attempt < self.retries:
-                await asyncio.sleep(self._delay(attempt, response))
-        raise last
+                delay = self._delay(attempt, response)
+                logger.info("retrying %d rows in %.3f s after: %s", chunk.shape[0], delay, outcome)
+                await asyncio.sleep(delay)
+        raise outcome
