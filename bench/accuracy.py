@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import argparse
 import time
-from importlib import resources
 from pathlib import Path
 
 import numpy as np
@@ -24,7 +23,7 @@ import numpy as np
 from mlvq.bench.report import run_standalone, write_json
 from mlvq.kernels import PRESETS, ReferenceEvaluator
 from mlvq.kernels.opencl import Device, OpenCLEvaluator
-from mlvq.materialset import MaterialSet
+from mlvq.materialset import MaterialSet, default_material_path
 from mlvq.testing import frame_coords, hard_coords, random_coords, to_vectors
 
 
@@ -35,10 +34,6 @@ def errors(got: np.ndarray, want: np.ndarray) -> dict[str, float]:
     diff = g - w
     return {"rel_rmse": float(np.sqrt(np.mean(diff ** 2)) / rms) if rms > 0 else 0.0,
             "max_row_over_max": float(np.abs(diff).max() / np.abs(w).max()) if w.size and np.abs(w).max() > 0 else 0.0}
-
-
-def default_material_path() -> Path:
-    return Path(str(resources.files("mlvq") / "data" / "default.mlvq"))
 
 
 def run(material_path: Path, rows: int, device_spec=None) -> dict:

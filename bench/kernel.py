@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from mlvq.bench.report import run_standalone, write_json
-from mlvq.kernels import PRESETS, ReferenceEvaluator
+from mlvq.kernels import PRESETS, ReferenceEvaluator, get_preset
 from mlvq.kernels.opencl import CL_DIR, Device, OpenCLEvaluator
 from mlvq.materialset import Grid
 from mlvq.testing import frame_coords, random_coords, random_material_set, sizes_for_bytes
@@ -192,8 +192,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def main(args: argparse.Namespace) -> int:
     for preset in args.presets:
-        if preset not in PRESETS:
-            raise ValueError(f"unknown preset {preset!r} (one of: {', '.join(PRESETS)})")
+        get_preset(preset)  # the one "unknown quality" error
     for pattern in args.patterns:
         if pattern not in PATTERNS:
             raise ValueError(f"unknown pattern {pattern!r} (one of: {', '.join(PATTERNS)})")

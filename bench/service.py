@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from mlvq.kernels import make_evaluator
-from mlvq.materialset import MaterialSet
+from mlvq.materialset import MaterialSet, default_material_path
 from mlvq.testing import random_coords, random_material_set, sizes_for_bytes
 
 DEFAULT_BATCHES = "1000,10000,100000,1000000,2000000"
@@ -40,7 +40,6 @@ def bench_material(path: str | None, folder: Path) -> tuple[Path, str]:
     if path:
         mset = MaterialSet.read(path)
         return Path(path), next(iter(mset.materials))
-    from mlvq.service.core import default_material_path
     try:
         default = default_material_path()
         return default, next(iter(MaterialSet.read(default).materials))

@@ -23,7 +23,6 @@ import logging
 import sys
 import time
 from dataclasses import dataclass
-from importlib import resources
 from pathlib import Path
 from typing import Protocol, Sequence
 
@@ -33,6 +32,7 @@ from mlvq.clients.scene import (Scene, SceneError, Surface, default_scene_json, 
                                 parse_scene)
 from mlvq.clients.cli import add_connection_arguments, urls_from
 from mlvq.errors import MLVQError
+from mlvq.materialset import default_material_path
 
 logger = logging.getLogger(__name__)
 
@@ -102,11 +102,6 @@ class ServiceBackend:
 
     def close(self) -> None:
         self.client.close()
-
-
-def packaged_default() -> Path | None:
-    path = resources.files("mlvq") / "data" / "default.mlvq"
-    return Path(str(path)) if path.is_file() else None
 
 
 # -- geometry ----------------------------------------------------------------------------------
@@ -375,11 +370,7 @@ def open_backend(args: argparse.Namespace) -> Backend:
     if urls and not args.local:
         return ServiceBackend(urls, token=args.token, chunk_rows=args.chunk_rows,
                               concurrency=args.concurrency)
-    path = args.local or packaged_default()
-    if path is None:
-        raise FileNotFoundError("no material: the packaged default mlvq/data/default.mlvq is "
-                                "missing; pass --local FILE.mlvq or --url URL")
-    return LocalBackend(path, args.backend)
+    return LocalBackend(args.local or default_material_path(), args.backend)
 
 
 def material_mapping(specs: Sequence[str]) -> dict[str | None, str]:

@@ -13,6 +13,7 @@ import re
 import zipfile
 import zlib
 from dataclasses import dataclass, field
+from importlib import resources
 from pathlib import Path
 from typing import Any, BinaryIO
 
@@ -230,6 +231,16 @@ class MaterialSet:
                    **arrays)
         mset.validate()
         return mset
+
+
+def default_material_path() -> Path:
+    """The material that ships with the package (mlvq/data/default.mlvq, made by
+    `python -m mlvq.encoder.default`); FileNotFoundError naming it where an install lacks it."""
+    path = resources.files("mlvq") / "data" / "default.mlvq"
+    if not path.is_file():
+        raise FileNotFoundError("the packaged default material mlvq/data/default.mlvq is missing "
+                                "from this installation; name a .mlvq file instead")
+    return Path(str(path))
 
 
 # -- helpers ---------------------------------------------------------------------------------

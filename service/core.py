@@ -13,7 +13,6 @@ import logging
 import threading
 import time
 from dataclasses import dataclass, field
-from importlib import resources
 from pathlib import Path
 from typing import Any, Callable
 
@@ -23,7 +22,7 @@ from mlvq import __version__
 from mlvq.errors import InvalidInput, MLVQFormatError
 from mlvq.kernels import make_evaluator
 from mlvq.kernels import parametrization as pm
-from mlvq.materialset import MaterialSet, valid_material_name
+from mlvq.materialset import MaterialSet, default_material_path, valid_material_name
 from mlvq.service import wire
 from mlvq.service.config import ServiceConfig
 from mlvq.service.errors import BadRequest, Internal, NotFound, ServiceError, TooLarge, Unavailable
@@ -33,15 +32,6 @@ logger = logging.getLogger(__name__)
 
 # Above this many rows validation runs off the event loop (a thread hop costs ~0.1 ms).
 _OFFLOAD_ROWS = 1 << 16
-
-
-def default_material_path() -> Path:
-    """The material that ships with the package (mlvq/data/default.mlvq)."""
-    path = resources.files("mlvq") / "data" / "default.mlvq"
-    if not path.is_file():
-        raise FileNotFoundError("the packaged default material mlvq/data/default.mlvq is missing "
-                                "from this installation; pass --material FILE.mlvq")
-    return Path(str(path))
 
 
 @dataclass(eq=False)

@@ -6,7 +6,7 @@ from __future__ import annotations
 import json
 
 from mlvq.bench import accuracy, kernel
-from mlvq.bench.accuracy import default_material_path
+from mlvq.materialset import default_material_path
 from mlvq.cli import main
 
 
