@@ -96,15 +96,14 @@ def direction(theta: np.ndarray, phi: np.ndarray) -> np.ndarray:
 def hard_coords(grid: Grid, width: int, height: int, n: int = 64, seed: int = 0) -> dict[str, np.ndarray]:
     """Angles-layout rows for each hard input class, float32 [n, 6] per class: poles, exact
     grazing, the mirror and retro planes, beta at +-pi/2, phi_v on and next to grid samples and
-    across the 0/2pi wrap, phi far outside [0, 2pi), u/v negative, huge and next to texel edges,
-    and rows below the horizon."""
+    across the 0/2pi wrap, phi far outside [0, 2pi) and huge (to 3e38), u/v negative, huge and
+    next to texel edges, and rows below the horizon."""
     rng = np.random.default_rng(seed)
     f32 = np.float32
     half_pi = f32(np.pi / 2)
 
-    def base() -> np.ndarray:
-        c = random_coords(n, int(rng.integers(1 << 31))).astype(np.float64)
-        return c
+    def base() -> np.ndarray:  # fresh random rows, edited per class in float64
+        return random_coords(n, int(rng.integers(1 << 31))).astype(np.float64)
 
     def ulps(x: np.ndarray, k: np.ndarray) -> np.ndarray:
         x = np.asarray(x, f32)
