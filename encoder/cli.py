@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from mlvq.encoder.btf import BTF, product_sampling, ring_directions, save_npz
-from mlvq.encoder.compress import DEFAULT_GRID, RESAMPLE_MODES, Settings, Thresholds, \
+from mlvq.encoder.compress import DEFAULT_GRID, MANTISSA_BITS, RESAMPLE_MODES, Settings, Thresholds, \
     compress_btfs, default_color_model
 from mlvq.errors import InvalidInput
 from mlvq.materialset import COLOR_MODELS, MATERIAL_NAME, Grid, MaterialSet, valid_material_name
@@ -94,6 +94,10 @@ def add_encoder_options(c: argparse.ArgumentParser) -> None:
     c.add_argument("--penalty", type=float,
                    help="the fit's Laplacian weight, relative to the data term; default: chosen "
                    "on held-out directions")
+    c.add_argument("--mantissa-bits", type=int, default=MANTISSA_BITS,
+                   help="significant bits kept of the stored scales and P1 values, 1 to 23: "
+                   "the zeroed low bits deflate (default %(default)s, a relative error of at "
+                   "most 2^-11; 23 keeps float32)")
 
 
 def settings_from(args: argparse.Namespace, btfs: list[BTF]) -> Settings:
@@ -117,9 +121,13 @@ def settings_from(args: argparse.Namespace, btfs: list[BTF]) -> Settings:
     penalty = getattr(args, "penalty", None)
     if penalty is not None and not (np.isfinite(penalty) and penalty > 0):
         raise InvalidInput(f"--penalty must be a number > 0, got {penalty}")
+    bits = getattr(args, "mantissa_bits", MANTISSA_BITS)
+    if not 1 <= bits <= 23:
+        raise InvalidInput(f"--mantissa-bits must be an integer from 1 to 23, got {bits}")
     return Settings(grid=grid, color_model=model, thresholds=th,
                     progress=not getattr(args, "no_progress", True) and sys.stderr.isatty(),
-                    resample=getattr(args, "resample", "fit"), penalty=penalty)
+                    resample=getattr(args, "resample", "fit"), penalty=penalty,
+                    mantissa_bits=bits)
 
 
 def _parse_materials(specs: list[str]) -> list[tuple[str, Path]]:

@@ -26,7 +26,6 @@ from the tree when a search tests them).
 
 from __future__ import annotations
 
-import io
 import logging
 import time
 from dataclasses import asdict, dataclass, field, replace
@@ -38,6 +37,7 @@ from mlvq.encoder.btf import BTF
 from mlvq.encoder.progress import bar
 from mlvq.kernels.colour import from_rgb, to_rgb
 from mlvq.materialset import Grid, Material, MaterialSet
+from mlvq.ratio import file_bytes
 
 log = logging.getLogger(__name__)
 
@@ -48,6 +48,12 @@ RESAMPLE_MODES = ("fit", "sample")   # see mlvq.encoder.resample
 SKETCH = 128         # sketch width of the long levels (P4, P3); see _Level
 CANDIDATES = 4       # entries a sketched search tests exactly
 DEFAULT_GRID = Grid(n_phi=12, n_theta=7, n_alpha=11, n_beta=11, beta_spacing="angle")
+# Significant bits kept of the stored scales (P6, P4, P3, P2) and P1 values: a relative error of
+# at most 2^-11 each, far under 8-bit sources' steps and any level's tolerance, and float16's own
+# mantissa, so the `half` preset's copy of them is exact. The zeroed low bits deflate, which
+# makes files about a third smaller. C (chroma) keeps float32: it is small, and the conversion
+# to RGB amplifies u'v' errors in saturated colours. 23 keeps float32 everywhere.
+MANTISSA_BITS = 10
 
 
 @dataclass(frozen=True)
@@ -86,6 +92,7 @@ class Settings:
     penalty: float | None = None   # the fit's Laplacian weight; None: chosen on held-out directions
     block: int = 512               # texels resampled and inserted at a time
     max_bytes: int | None = None   # the file may not be larger (the source's size)
+    mantissa_bits: int = MANTISSA_BITS
 
 
 # -- one codebook level ---------------------------------------------------------------------
@@ -351,6 +358,18 @@ def _index(entry: np.ndarray) -> np.ndarray:
     return np.where(entry == ZERO, 0, entry).astype(np.uint32)
 
 
+def round_mantissa(x: np.ndarray, bits: int) -> np.ndarray:
+    """float32 x rounded to `bits` significant bits (after the leading one), to nearest: sign
+    and magnitude are separate in IEEE 754, so adding half of the dropped unit to the bits and
+    masking rounds both signs alike. 0 stays 0; bits >= 23 returns x unchanged."""
+    x = np.asarray(x, np.float32)
+    if bits >= 23:
+        return x
+    drop = 23 - bits
+    u = x.view(np.uint32) + np.uint32(1 << (drop - 1))
+    return (u & np.uint32((0xFFFFFFFF << drop) & 0xFFFFFFFF)).view(np.float32)
+
+
 # -- the whole tree -------------------------------------------------------------------------
 
 @dataclass
@@ -487,7 +506,9 @@ class Compressor:
 
     def _store(self, x4: np.ndarray, f: "_Found") -> tuple[np.ndarray, np.ndarray]:
         """Bottom-up: rows of the new entries, scales fitted to what their parts decode to.
-        Returns the texels' P4 entries and P6 scales."""
+        Scales and P1 values are rounded (`MANTISSA_BITS`) before the level above fits its
+        scales to them, so the rounding does not compound either. Returns the texels' P4 entries and P6
+        scales."""
         g = self.s.grid
         p, q, a, b = g.n_phi, g.n_theta, g.n_alpha, g.n_beta
         self._append("c", f.xc[f.newc])
@@ -496,26 +517,33 @@ class Compressor:
         self.i1.add_recon(self.c.gather(f.ec).reshape(len(f.newi1), b * 2))
         self._append("i2", _index(f.ei1).reshape(len(f.newi2), a))
         self.i2.add_recon(self.i1.gather(f.ei1).reshape(len(f.newi2), a * b * 2))
-        p1_rows = self.p1.normalize(f.x1[f.new1])[0]
+        p1_rows = self._round(self.p1.normalize(f.x1[f.new1])[0])
         self._append("p1", p1_rows)
         self.p1.add_recon(p1_rows)
         r1 = self.p1.gather(f.e1)
-        s2 = _ls_scale(f.x1, r1)
+        s2 = self._scale(f.x1, r1)
         self._append("p2_index", _index(f.e1).reshape(len(f.new2), a))
         self._append("p2_scale", s2.reshape(len(f.new2), a))
         self.p2.add_recon((s2[:, None] * r1).reshape(len(f.new2), a * b))
         m = self._m_entries(f.e2, f.ei2)
         r2 = self._m_gather(m)
-        s3 = _ls_scale(f.x2.reshape(len(f.x2), a * b * 3), r2)
+        s3 = self._scale(f.x2.reshape(len(f.x2), a * b * 3), r2)
         self._append("p3_index", _index(m).reshape(len(f.new3), q))
         self._append("p3_scale", s3.reshape(len(f.new3), q))
         self.p3.add_recon((s3[:, None] * r2).reshape(len(f.new3), q * a * b * 3))
         r3 = self.p3.gather(f.e3)
-        s4 = _ls_scale(f.x3, r3)
+        s4 = self._scale(f.x3, r3)
         self._append("p4_index", _index(f.e3).reshape(len(f.new4), p))
         self._append("p4_scale", s4.reshape(len(f.new4), p))
         self.p4.add_recon((s4[:, None] * r3).reshape(len(f.new4), p * q * a * b * 3))
-        return f.e4, _ls_scale(x4, self.p4.gather(f.e4))
+        return f.e4, self._scale(x4, self.p4.gather(f.e4))
+
+    def _round(self, x: np.ndarray) -> np.ndarray:
+        return round_mantissa(x, self.s.mantissa_bits)
+
+    def _scale(self, target: np.ndarray, recon: np.ndarray) -> np.ndarray:
+        """Least-squares scales of `recon` onto `target`, rounded as stored."""
+        return self._round(_ls_scale(target, recon))
 
     def _append(self, key: str, rows: np.ndarray) -> None:
         self.rows[key].append(rows)
@@ -571,6 +599,7 @@ class Compressor:
         arrays["m"] = m if len(m) else np.zeros((1, 2), np.uint32)
         head = {"encoder": {"thresholds": asdict(self.s.thresholds), "chunk": self.s.chunk,
                             "resample": self.s.resample, "sketch": SKETCH,
+                            "mantissa_bits": self.s.mantissa_bits,
                             "candidates": CANDIDATES},
                 "materials_info": self.stats}
         head.update(info or {})
@@ -589,12 +618,6 @@ def rgb_scale_for(btf: BTF) -> float:
     """A power of two near the peak, so P6 scales stay near 1 for any exposure."""
     peak = btf.peak()
     return float(2.0 ** np.round(np.log2(peak))) if peak > 0 else 1.0
-
-
-def _file_bytes(mset: MaterialSet) -> int:
-    buf = io.BytesIO()
-    mset.write(buf)
-    return len(buf.getvalue())
 
 
 def compress_btfs(btfs: dict[str, BTF], settings: Settings, info: dict | None = None) -> MaterialSet:
@@ -626,7 +649,7 @@ def compress_btfs(btfs: dict[str, BTF], settings: Settings, info: dict | None = 
         mset = comp.build(head)
         if settings.max_bytes is None:
             return mset
-        size = _file_bytes(mset)
+        size = file_bytes(mset)
         if size <= settings.max_bytes:
             return mset
         if previous is not None and size > 0.98 * previous:

@@ -11,7 +11,8 @@ import pytest
 
 from mlvq.encoder import cli
 from mlvq.encoder.btf import BTF, product_sampling, ring_directions
-from mlvq.encoder.compress import Compressor, Settings, Thresholds, compress_btfs
+from mlvq.encoder.compress import MANTISSA_BITS, Compressor, Settings, Thresholds, compress_btfs, \
+    round_mantissa
 from mlvq.encoder.metrics import delta_e2000, material_errors
 from mlvq.encoder.resample import grid_axes, grid_lights
 from mlvq.encoder.synth import synthesize
@@ -35,19 +36,54 @@ def grid_coords(grid: Grid, w: int, h: int) -> tuple[np.ndarray, np.ndarray]:
     return coords.reshape(-1, 6).astype(np.float32), ok.reshape(-1)
 
 
+# (mantissa bits, rtol): float32 kept, or the default rounding of the stored scales and P1 values
+# to 10 bits (2^-11 each; a decoded value is the product of P6, P4, P3, P2 scales and a P1 value)
+@pytest.mark.parametrize("bits,rtol", [(23, 2e-4), (MANTISSA_BITS, 5 * 2.0 ** -11 + 2e-4)])
 @pytest.mark.parametrize("model", ["ycbcr", "yuv"])
-def test_lossless_tree_decodes_the_grid_values(model):
+def test_lossless_tree_decodes_the_grid_values(model, bits, rtol):
     grid = Grid(n_phi=4, n_theta=3, n_alpha=5, n_beta=5)
     rng = np.random.default_rng(1)
     w, h = 3, 2
     values = rng.uniform(0.05, 1.0, (w * h, 4, 3, 5, 5, 3)).astype(np.float32)
     values[0, 1] = 0  # a black phi slice: scale 0
-    comp = Compressor(Settings(grid=grid, color_model=model, thresholds=LOSSLESS))
+    comp = Compressor(Settings(grid=grid, color_model=model, thresholds=LOSSLESS,
+                               mantissa_bits=bits))
     comp.add("m", values, w, h)
     mset = MaterialSet.read(_bytes(comp.build()))
     coords, ok = grid_coords(grid, w, h)
-    got = ReferenceEvaluator(mset).evaluate("m", coords)
-    np.testing.assert_allclose(got[ok], values.reshape(-1, 3)[ok], rtol=2e-4, atol=1e-6)
+    got, want = ReferenceEvaluator(mset).evaluate("m", coords)[ok], values.reshape(-1, 3)[ok]
+    # relative to the brightest channel: the rounded factors scale luminance and chroma together
+    bound = rtol * want.max(axis=1, keepdims=True) + 1e-6
+    assert np.all(np.abs(got - want) <= bound), float(np.max(np.abs(got - want) / bound))
+
+
+def test_round_mantissa_keeps_the_bits_asked_for():
+    x = np.array([1.0, -1.0, 0.0, -0.0, 1 + 2.0 ** -11, 1 + 3 * 2.0 ** -12, 3.14159265, -2.5e-30,
+                  6.1e-5, 65504.0, 1e30], np.float32)
+    got = round_mantissa(x, 10)
+    assert got.dtype == np.float32
+    np.testing.assert_array_equal(np.signbit(got), np.signbit(x))
+    # to nearest: 1 + 2^-11 is half a unit (up, away from zero); 1 + 3*2^-12 rounds up to 1 + 2^-10
+    assert got[4] == np.float32(1 + 2.0 ** -10) and got[5] == np.float32(1 + 2.0 ** -10)
+    assert np.all(np.abs(got - x) <= np.abs(x) * 2.0 ** -11)
+    assert np.all((got.view(np.uint32) & np.uint32((1 << 13) - 1)) == 0)   # low 13 bits zero
+    # float16 holds 10 bits too: in its normal range the half preset's copy is exact
+    normal = np.abs(x) >= 2.0 ** -14
+    normal &= np.abs(x) <= 65504
+    np.testing.assert_array_equal(got[normal].astype(np.float16).astype(np.float32), got[normal])
+    np.testing.assert_array_equal(round_mantissa(x, 23), x)
+
+
+def test_rounding_shrinks_the_file_and_costs_no_error(weave):
+    sizes, errs = {}, {}
+    for bits in (23, MANTISSA_BITS):
+        s = Settings(grid=GRID, color_model="ycbcr", thresholds=Thresholds.from_quality(0.5, "ycbcr"),
+                     mantissa_bits=bits, resample="sample")
+        mset = compress_btfs({"w": weave}, s)
+        sizes[bits], errs[bits] = len(_bytes(mset)), material_errors(mset, "w", weave)["psnr_db"]
+        assert mset.info["encoder"]["mantissa_bits"] == bits
+    assert sizes[MANTISSA_BITS] < 0.85 * sizes[23], sizes
+    assert abs(errs[MANTISSA_BITS] - errs[23]) < 0.05, errs
 
 
 def _bytes(mset: MaterialSet) -> bytes:
@@ -161,11 +197,14 @@ def test_cli_synth_then_compress(tmp_path):
     out = tmp_path / "o.mlvq"
     args = parser.parse_args(["compress", str(src), "-o", str(out), "-m", f"f={folder}",
                               "--quality", "0.3", "--eps-p1", "0.02", "--grid", "8,5,9,9",
-                              "--metrics", "--no-progress"])
+                              "--mantissa-bits", "12", "--metrics", "--no-progress"])
     assert args.func(args) == 0
     mset = MaterialSet.read(out)
     assert set(mset.materials) == {"w", "f"} and mset.grid == Grid(8, 5, 9, 9)
     assert mset.info["encoder"]["thresholds"]["p1"] == 0.02
+    assert mset.info["encoder"]["mantissa_bits"] == 12
+    for stored in (mset.p1, mset.p2_scale, mset.p3_scale, mset.p4_scale, mset.materials["w"].p6_scale):
+        assert not np.any(stored.view(np.uint32) & np.uint32((1 << 11) - 1))   # 23 - 12 bits zero
     assert mset.info["errors"]["w"]["measured"]["psnr_db"] > 15
     assert mset.info["errors"]["w"]["heldout"]["psnr_db"] > 15   # fresh shading, 2000 pairs
     assert mset.info["errors"]["f"]["heldout"]["what"] == "656 held-out directions"
@@ -184,11 +223,12 @@ def test_default_material_ships_and_decodes():
 
 
 def _grid_check(btf: BTF, grid: Grid, model: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(decoded, resampled, well-defined mask) at every texel x grid point, lossless tree."""
+    """(decoded, resampled, well-defined mask) at every texel x grid point, lossless tree
+    (float32 kept)."""
     from mlvq.encoder.resample import resample
 
     mset = compress_btfs({"m": btf}, Settings(grid=grid, color_model=model, thresholds=LOSSLESS,
-                                              resample="sample"))
+                                              resample="sample", mantissa_bits=23))
     mset = MaterialSet.read(_bytes(mset))
     coords, ok = grid_coords(grid, btf.width, btf.height)
     got = ReferenceEvaluator(mset).evaluate("m", coords)
@@ -211,7 +251,7 @@ def test_compress_btfs_decodes_the_resampled_grid(model, spacing):
 @pytest.mark.parametrize("quality", [None, 0.5])
 def test_black_texture_and_single_bright_texel(model, quality):
     th = LOSSLESS if quality is None else Thresholds.from_quality(quality, model)
-    settings = Settings(grid=Grid(4, 3, 5, 5), color_model=model, thresholds=th)
+    settings = Settings(grid=Grid(4, 3, 5, 5), color_model=model, thresholds=th, mantissa_bits=23)
     black = np.zeros((len(SMALL_DIRS[0]), 3, 2, 3), np.float32)
     bright = black.copy()
     bright[:, 1, 0] = [5.0, 0.2, 0.0]
@@ -256,6 +296,8 @@ def test_cli_compress_bad_options_are_clear_errors(tmp_path):
     base = ["compress", str(src), "-o", str(tmp_path / "o.mlvq"), "--grid", "4,3,5,5"]
     for extra, message in ((["--crop", "0x2"], "--crop"), (["--crop=-2x2"], "--crop"),
                            (["--eps-p1", "-0.1"], "--eps-p1"), (["--quality", "1.5"], "--quality"),
+                           (["--mantissa-bits", "0"], "--mantissa-bits"),
+                           (["--mantissa-bits", "24"], "--mantissa-bits"),
                            (["-o", str(tmp_path)], "cannot write")):
         args = parser.parse_args(base + extra)
         with pytest.raises(InvalidInput, match=message):

@@ -49,7 +49,8 @@ def test_fit_reproduces_a_btf_the_grid_represents(dirs, grid):
     images = measured.reshape(len(dirs[0]), 2, 2, 3)
     btf = BTF(images, *dirs, hdr=True)
     mset = compress_btfs({"m": btf}, Settings(grid=grid, color_model="ycbcr", penalty=1e-9,
-                                              thresholds=Thresholds(0, 0, 0, 0, 0)))
+                                              thresholds=Thresholds(0, 0, 0, 0, 0),
+                                              mantissa_bits=23))
     mset = MaterialSet.read(io.BytesIO(_bytes(mset)))
     d, t = np.divmod(np.arange(len(dirs[0]) * 4), 4)
     got = ReferenceEvaluator(mset).evaluate("m", coords_for(btf, d, t))
