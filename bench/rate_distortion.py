@@ -9,10 +9,15 @@ in the same run, is a truncated SVD of the BTF matrix [texels, directions x RGB]
 form UBO2014 distributes) with as many float32 components as fit in the same bytes; it has no
 value at unmeasured directions.
 
+The default quality is held to a target on the default material (`weave`, 32^2 texels, the Bonn
+81 x 81 directions, whose fitted floor is near 40 dB): at least 34 dB at the measured directions
+and 31 dB at held-out pairs, at 1:40 or better. The run prints whether it holds, beside the
+floor; on materials whose floor is under the target (`bumps`, `tiles`) it cannot.
+
 `--sizes 64,128,256` adds the default compress at those texture sizes, each in a fresh process
 (its peak RSS is that process's), beside Havran et al.'s 1:233-1:2040 on 256^2-texel BTFs.
 
-    python -m mlvq.bench.rate_distortion [--size 16] [--sizes 64,128] [--json rd.json]
+    python -m mlvq.bench.rate_distortion [--kind weave] [--size 32] [--sizes 64,128] [--json rd.json]
 """
 
 from __future__ import annotations
@@ -30,19 +35,21 @@ from queue import Empty
 import numpy as np
 
 from mlvq.encoder.btf import BTF
-from mlvq.encoder.compress import DEFAULT_GRID, Compressor, Settings, Thresholds, compress_btfs, \
-    rgb_scale_for
+from mlvq.encoder.compress import DEFAULT_GRID, DEFAULT_QUALITY, Compressor, Settings, Thresholds, \
+    compress_btfs, rgb_scale_for
 from mlvq.encoder.fit import decode_weights
 from mlvq.encoder.metrics import errors, heldout_set, material_errors, sample_pairs, \
     synthetic_heldout_errors
 from mlvq.encoder.resample import Resampler
-from mlvq.encoder.synth import synthesize
+from mlvq.encoder.synth import KINDS, synthesize
 from mlvq.ratio import compression_ratio, file_bytes
 
 log = logging.getLogger(__name__)
 
-KIND, SEED = "bumps", 0          # a height field with parallax, masking and cast shadows
-QUALITIES = (0.25, 0.5, 1.0)
+KIND, SIZE, SEED = "weave", 32, 0   # a height field with parallax, masking and cast shadows
+QUALITIES = (0.25, 0.5, 0.75)   # --quality 1 adds the near-lossless point (2 min more)
+# the default quality's target on KIND at SIZE: (measured dB, held-out dB, ratio)
+TARGET = (34.0, 31.0, 40.0)
 SAMPLES = 200_000
 HELDOUT_PAIRS = 2000
 HAVRAN = "1:233-1:2040"          # Havran, Filip, Myszkowski 2010, 256^2-texel Bonn BTFs
@@ -91,14 +98,40 @@ def _print(row: dict) -> None:
           f"{h['delta_e2000_mean']:>5.2f}{tail}", flush=True)
 
 
-def run(size: int = 16, qualities=QUALITIES, samples: int = SAMPLES,
-        modes=("fit", "sample")) -> dict:
+def default_target(rows: list[dict]) -> dict | None:
+    """Whether the fit at the default quality meets TARGET, beside the fitted floor."""
+    fit = {r["setting"]: r for r in rows if r["resample"] == "fit"}
+    point, floor = fit.get(f"q={DEFAULT_QUALITY:g}"), fit.get("floor")
+    if point is None or floor is None:
+        return None
+    db, held_db, ratio = TARGET
+    return {"quality": DEFAULT_QUALITY, "psnr_db": point["mlvq"]["psnr_db"],
+            "heldout_psnr_db": point["heldout"]["psnr_db"], "ratio": point["ratio"],
+            "floor_db": floor["mlvq"]["psnr_db"], "heldout_floor_db": floor["heldout"]["psnr_db"],
+            "target": {"psnr_db": db, "heldout_psnr_db": held_db, "ratio": ratio},
+            "met": bool(point["mlvq"]["psnr_db"] >= db and point["heldout"]["psnr_db"] >= held_db
+                        and point["ratio"] >= ratio)}
+
+
+def _print_target(t: dict, kind: str, size: int) -> None:
+    want = t["target"]
+    print(f"default quality {t['quality']:g}: {t['psnr_db']:.2f} dB measured, "
+          f"{t['heldout_psnr_db']:.2f} dB held out, 1:{t['ratio']:.0f} (floor {t['floor_db']:.2f} "
+          f"/ {t['heldout_floor_db']:.2f} dB); target >= {want['psnr_db']:g} / "
+          f">= {want['heldout_psnr_db']:g} dB at 1:{want['ratio']:.0f} or better: "
+          f"{'met' if t['met'] else 'not met'}"
+          + ("" if (kind, size) == (KIND, SIZE) else f" (the target is set on {KIND} at {SIZE}^2)"),
+          flush=True)
+
+
+def run(size: int = SIZE, qualities=QUALITIES, samples: int = SAMPLES,
+        modes=("fit", "sample"), kind: str = KIND) -> dict:
     grid, model = DEFAULT_GRID, "ycbcr"
-    btf = synthesize(KIND, size, SEED, name=f"{KIND}-ldr")
+    btf = synthesize(kind, size, SEED, name=f"{kind}-ldr")
     held = heldout_set(btf, HELDOUT_PAIRS)         # shaded once, shared by every row
     fresh = held[0]
     pairs = sample_pairs(btf, samples)
-    print(f"rate-distortion: {KIND} (8-bit sRGB), {size}^2 texels, {btf.n_directions} measured "
+    print(f"rate-distortion: {kind} (8-bit sRGB), {size}^2 texels, {btf.n_directions} measured "
           f"directions, {fresh.n_directions} held-out pairs, grid {grid.to_json()}")
     print(f"{'resample':<6} {'setting':<7} {'bytes':>9} {'ratio':>7} {'PSNR':>6} {'dE00':>5} "
           f"{'hPSNR':>6} {'hdE00':>5} {'sec':>6} | {'SVD k':>5} {'PSNR':>6} {'dE00':>5}",
@@ -131,23 +164,40 @@ def run(size: int = 16, qualities=QUALITIES, samples: int = SAMPLES,
                    "svd": svd_baseline(btf, nbytes, pairs)}
             rows.append(row)
             _print(row)
-    return {"texels_per_side": size, "grid": grid.to_json(), "samples": samples, "rows": rows}
+        if mode == "fit" and (target := default_target(rows)):
+            _print_target(target, kind, size)
+    return {"kind": kind, "texels_per_side": size, "grid": grid.to_json(), "samples": samples,
+            "rows": rows, "default_target": default_target(rows)}
 
 
-def _scale_point(size: int, quality: float, out) -> None:
+def _scale_point(kind: str, size: int, quality: float, out) -> None:
     """One default compress (fit) at size^2 texels; runs in a fresh process."""
-    btf = synthesize(KIND, size, SEED, name=f"{KIND}-ldr")
+    btf = synthesize(kind, size, SEED, name=f"{kind}-ldr")
     t0 = time.perf_counter()
     settings = Settings(thresholds=Thresholds.from_quality(quality, "ycbcr"),
                         max_bytes=btf.source_bytes())
     mset = compress_btfs({btf.name: btf}, settings)
     seconds = time.perf_counter() - t0
     nbytes = file_bytes(mset)
-    out.put({"size": size, "quality": quality, "bytes": nbytes, "seconds": seconds,
+    out.put({"kind": kind, "size": size, "quality": quality, "bytes": nbytes, "seconds": seconds,
              "ratio": compression_ratio(btf.source_bytes(), nbytes),
              "measured": material_errors(mset, btf.name, btf, SAMPLES),
              "heldout": synthetic_heldout_errors(mset, btf.name, btf),
-             "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024})
+             "peak_rss_mb": peak_rss_mb()})
+
+
+def peak_rss_mb() -> float:
+    """This process's own peak resident memory. Linux keeps ru_maxrss across fork and exec, so
+    a spawned child would report its parent's peak if that were larger; VmHWM belongs to the
+    process's own address space. ru_maxrss where there is no /proc."""
+    try:
+        with open("/proc/self/status") as status:
+            for line in status:
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1]) / 1024
+    except OSError:
+        pass
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
 
 def _result(queue, proc, size: int) -> dict:
@@ -161,8 +211,8 @@ def _result(queue, proc, size: int) -> dict:
                     from None
 
 
-def run_sizes(sizes: list[int], quality: float = 0.5) -> list[dict]:
-    print(f"texture size: default compress (fit, quality {quality:g}), {KIND}; Havran et al. "
+def run_sizes(sizes: list[int], quality: float = DEFAULT_QUALITY, kind: str = KIND) -> list[dict]:
+    print(f"texture size: default compress (fit, quality {quality:g}), {kind}; Havran et al. "
           f"report {HAVRAN} at 256^2")
     print(f"{'texels':>8} {'bytes':>10} {'ratio':>8} {'PSNR':>6} {'hPSNR':>6} {'sec':>7} "
           f"{'peak RSS MB':>11}", flush=True)
@@ -170,7 +220,7 @@ def run_sizes(sizes: list[int], quality: float = 0.5) -> list[dict]:
     rows = []
     for size in sizes:
         queue = ctx.Queue()
-        proc = ctx.Process(target=_scale_point, args=(size, quality, queue))
+        proc = ctx.Process(target=_scale_point, args=(kind, size, quality, queue))
         proc.start()
         row = _result(queue, proc, size)
         proc.join()
@@ -203,7 +253,7 @@ def plot(result: dict, path: Path) -> None:
     ax.set_xscale("log")
     ax.set_xlabel("compression ratio (source bytes / .mlvq bytes)")
     ax.set_ylabel("PSNR [dB]")
-    ax.set_title(f"MLVQ, {result['texels_per_side']}$^2$ texels")
+    ax.set_title(f"MLVQ, {result['kind']}, {result['texels_per_side']}$^2$ texels")
     ax.grid(True, which="both", alpha=0.3)
     ax.legend(fontsize=7)
     fig.tight_layout()
@@ -212,9 +262,11 @@ def plot(result: dict, path: Path) -> None:
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--size", type=int, default=16, help="texels per side (default 16)")
+    p.add_argument("--kind", choices=KINDS, default=KIND,
+                   help="synthetic material (default %(default)s)")
+    p.add_argument("--size", type=int, default=SIZE, help="texels per side (default %(default)s)")
     p.add_argument("--quality", type=float, action="append",
-                   help="quality settings to run (repeatable; default 0.25, 0.5, 1)")
+                   help="quality settings to run (repeatable; default 0.25, 0.5, 0.75)")
     p.add_argument("--samples", type=int, default=SAMPLES, help="error samples at the measured "
                    "directions (default %(default)s)")
     p.add_argument("--sizes", default="", help="comma-separated texture sizes for the ratio "
@@ -232,9 +284,10 @@ def cmd_rd(args: argparse.Namespace) -> int:
         print(f"--sizes wants integers like 64,128, got {args.sizes!r}", file=sys.stderr)
         return 2
     result = run(args.size, tuple(args.quality) if args.quality else QUALITIES,
-                 samples=args.samples, modes=("fit",) if args.no_sample else ("fit", "sample"))
+                 samples=args.samples, modes=("fit",) if args.no_sample else ("fit", "sample"),
+                 kind=args.kind)
     if sizes:
-        result["sizes"] = run_sizes(sizes)
+        result["sizes"] = run_sizes(sizes, kind=args.kind)
     if args.json:
         args.json.write_text(json.dumps(result, indent=1))
     if args.plot:

@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from mlvq.encoder.btf import BTF, product_sampling, ring_directions, save_npz
-from mlvq.encoder.compress import DEFAULT_GRID, MANTISSA_BITS, RESAMPLE_MODES, Settings, Thresholds, \
+from mlvq.encoder.compress import DEFAULT_GRID, DEFAULT_QUALITY, MANTISSA_BITS, RESAMPLE_MODES, Settings, Thresholds, \
     compress_btfs, default_color_model
 from mlvq.errors import InvalidInput
 from mlvq.materialset import COLOR_MODELS, MATERIAL_NAME, Grid, MaterialSet, valid_material_name
@@ -74,8 +74,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def add_encoder_options(c: argparse.ArgumentParser) -> None:
-    c.add_argument("--quality", type=float, default=0.5,
-                   help="0 (smallest) to 1 (near lossless); sets every threshold (default 0.5)")
+    c.add_argument("--quality", type=float, default=DEFAULT_QUALITY,
+                   help="0 (smallest) to 1 (near lossless); sets every threshold (default "
+                   "%(default)s)")
     for level, what in (("p4", "1 - SSIM for P4 (per texel)"), ("p3", "1 - SSIM for P3 (phi_v slices)"),
                         ("p2", "1 - SSIM for P2 (luminance alpha x beta)"),
                         ("p1", "1 - SSIM for P1 (luminance beta rows)"),

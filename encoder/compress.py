@@ -47,6 +47,7 @@ SSIM_C1, SSIM_C2 = 1e-4, 9e-4   # SSIM's stabilizers for unit-RMS data, K1 = 0.0
 RESAMPLE_MODES = ("fit", "sample")   # see mlvq.encoder.resample
 SKETCH = 128         # sketch width of the long levels (P4, P3); see _Level
 CANDIDATES = 4       # entries a sketched search tests exactly
+DEFAULT_QUALITY = 0.5
 DEFAULT_GRID = Grid(n_phi=12, n_theta=7, n_alpha=11, n_beta=11, beta_spacing="angle")
 # Significant bits kept of the stored scales (P6, P4, P3, P2) and P1 values: a relative error of
 # at most 2^-11 each, far under 8-bit sources' steps and any level's tolerance, and float16's own
@@ -85,7 +86,8 @@ class Thresholds:
 class Settings:
     grid: Grid = DEFAULT_GRID
     color_model: str = "ycbcr"
-    thresholds: Thresholds = field(default_factory=lambda: Thresholds.from_quality(0.6, "ycbcr"))
+    thresholds: Thresholds = field(default_factory=lambda: Thresholds.from_quality(DEFAULT_QUALITY,
+                                                                                   "ycbcr"))
     chunk: int = 1024
     progress: bool = False
     resample: str = "fit"          # or "sample" (barycentric, for comparison)

@@ -1,6 +1,7 @@
 """What lets a 256^2-texel BTF compress in bounded memory: 8-bit sources stay 8-bit until a
 block of texels is converted, the long codebook levels are searched by sketches that never
-accept beyond the tolerance, and the clamp correction takes only the directions it needs.
+accept beyond the tolerance, and the clamp correction takes only the directions it needs; and
+the rate-distortion bench's verdict on the default quality.
 (Peak memory and time are measured by `mlvq bench rd --sizes`, not asserted here.)"""
 
 from __future__ import annotations
@@ -106,3 +107,35 @@ def test_clamp_correction_through_k_equals_the_solve():
     np.testing.assert_allclose(through_k.fit(images), solved.fit(images), rtol=1e-4, atol=1e-5)
     np.testing.assert_allclose(w.clamp_excess(plain), w.decode(plain) - w.operator @ plain,
                                atol=1e-6)
+
+
+def test_rd_bench_judges_the_default_quality_against_its_target():
+    from mlvq.bench.rate_distortion import TARGET, default_target
+
+    def row(setting, db, held, ratio=None):
+        return {"resample": "fit", "setting": setting, "ratio": ratio,
+                "mlvq": {"psnr_db": db}, "heldout": {"psnr_db": held}}
+
+    floor = row("floor", 39.6, 39.3)
+    db, held, ratio = TARGET
+    assert default_target([floor, row("q=0.5", db, held, ratio)])["met"]
+    for miss in (row("q=0.5", db - 0.01, held, ratio), row("q=0.5", db, held - 0.01, ratio),
+                 row("q=0.5", db, held, ratio - 0.5)):
+        verdict = default_target([floor, miss])
+        assert not verdict["met"] and verdict["floor_db"] == 39.6
+    assert default_target([floor, row("q=0.25", 40, 40, 100)]) is None   # no default point
+    sampled = dict(row("q=0.5", 40, 40, 100), resample="sample")
+    assert default_target([floor, sampled]) is None
+
+
+def test_rd_bench_peak_memory_is_the_childs_own():
+    import multiprocessing
+
+    from mlvq.bench.rate_distortion import peak_rss_mb
+
+    ballast = np.ones(200 * 2 ** 20 // 8)          # the parent holds 200 MB more than a child
+    ctx = multiprocessing.get_context("spawn")
+    with ctx.Pool(1) as pool:
+        child = pool.apply(peak_rss_mb)
+    assert child < peak_rss_mb() - 150, (child, peak_rss_mb())
+    del ballast
