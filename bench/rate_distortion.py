@@ -17,7 +17,7 @@ floor; on materials whose floor is under the target (`bumps`, `tiles`) it cannot
 `--sizes 64,128,256` adds the default compress at those texture sizes, each in a fresh process
 (its peak RSS is that process's), beside Havran et al.'s 1:233-1:2040 on 256^2-texel BTFs.
 
-    python -m mlvq.bench.rate_distortion [--kind weave] [--size 32] [--sizes 64,128] [--json rd.json]
+    python -m mlvq.bench.rate_distortion [--kind weave] [--size 32] [--sizes 64,128] [--json F]
 """
 
 from __future__ import annotations

@@ -13,8 +13,8 @@ from pathlib import Path
 import numpy as np
 
 from mlvq.encoder.btf import BTF, product_sampling, ring_directions, save_npz
-from mlvq.encoder.compress import DEFAULT_GRID, DEFAULT_QUALITY, MANTISSA_BITS, RESAMPLE_MODES, Settings, Thresholds, \
-    compress_btfs, default_color_model
+from mlvq.encoder.compress import DEFAULT_GRID, DEFAULT_QUALITY, MANTISSA_BITS, RESAMPLE_MODES, \
+    Settings, Thresholds, compress_btfs, default_color_model
 from mlvq.errors import InvalidInput
 from mlvq.materialset import COLOR_MODELS, MATERIAL_NAME, Grid, MaterialSet, valid_material_name
 

@@ -51,9 +51,10 @@ DEFAULT_QUALITY = 0.5
 DEFAULT_GRID = Grid(n_phi=12, n_theta=7, n_alpha=11, n_beta=11, beta_spacing="angle")
 # Significant bits kept of the stored scales (P6, P4, P3, P2) and P1 values: a relative error of
 # at most 2^-11 each, far under 8-bit sources' steps and any level's tolerance, and float16's own
-# mantissa, so the `half` preset's copy of them is exact. The zeroed low bits deflate, which
-# makes files about a third smaller. C (chroma) keeps float32: it is small, and the conversion
-# to RGB amplifies u'v' errors in saturated colours. 23 keeps float32 everywhere.
+# mantissa, so the `half` preset's copy of them is exact (in its normal range, from 6.1e-5 on).
+# The zeroed low bits deflate, which makes files about a third smaller. C (chroma) keeps
+# float32: it is small, and the conversion to RGB amplifies u'v' errors in saturated colours.
+# 23 keeps float32 everywhere.
 MANTISSA_BITS = 10
 
 
@@ -509,8 +510,8 @@ class Compressor:
     def _store(self, x4: np.ndarray, f: "_Found") -> tuple[np.ndarray, np.ndarray]:
         """Bottom-up: rows of the new entries, scales fitted to what their parts decode to.
         Scales and P1 values are rounded (`MANTISSA_BITS`) before the level above fits its
-        scales to them, so the rounding does not compound either. Returns the texels' P4 entries and P6
-        scales."""
+        scales to them, so the rounding does not compound either. Returns the texels' P4
+        entries and P6 scales."""
         g = self.s.grid
         p, q, a, b = g.n_phi, g.n_theta, g.n_alpha, g.n_beta
         self._append("c", f.xc[f.newc])

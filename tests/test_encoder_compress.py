@@ -11,8 +11,8 @@ import pytest
 
 from mlvq.encoder import cli
 from mlvq.encoder.btf import BTF, product_sampling, ring_directions
-from mlvq.encoder.compress import MANTISSA_BITS, Compressor, Settings, Thresholds, compress_btfs, \
-    round_mantissa
+from mlvq.encoder.compress import MANTISSA_BITS, Compressor, Settings, Thresholds, \
+    compress_btfs, round_mantissa
 from mlvq.encoder.metrics import delta_e2000, material_errors
 from mlvq.encoder.resample import grid_axes, grid_lights
 from mlvq.encoder.synth import synthesize
@@ -77,8 +77,8 @@ def test_round_mantissa_keeps_the_bits_asked_for():
 def test_rounding_shrinks_the_file_and_costs_no_error(weave):
     sizes, errs = {}, {}
     for bits in (23, MANTISSA_BITS):
-        s = Settings(grid=GRID, color_model="ycbcr", thresholds=Thresholds.from_quality(0.5, "ycbcr"),
-                     mantissa_bits=bits, resample="sample")
+        s = Settings(grid=GRID, color_model="ycbcr", mantissa_bits=bits, resample="sample",
+                     thresholds=Thresholds.from_quality(0.5, "ycbcr"))
         mset = compress_btfs({"w": weave}, s)
         sizes[bits], errs[bits] = len(_bytes(mset)), material_errors(mset, "w", weave)["psnr_db"]
         assert mset.info["encoder"]["mantissa_bits"] == bits
