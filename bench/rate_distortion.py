@@ -136,7 +136,7 @@ def run(size: int = SIZE, qualities=QUALITIES, samples: int = SAMPLES,
     print(f"{'resample':<6} {'setting':<7} {'bytes':>9} {'ratio':>7} {'PSNR':>6} {'dE00':>5} "
           f"{'hPSNR':>6} {'hdE00':>5} {'sec':>6} | {'SVD k':>5} {'PSNR':>6} {'dE00':>5}",
           flush=True)
-    rows = []
+    rows, target = [], None
     for mode in modes:
         t0 = time.perf_counter()
         resampler = Resampler(btf, grid, mode)
@@ -167,7 +167,7 @@ def run(size: int = SIZE, qualities=QUALITIES, samples: int = SAMPLES,
         if mode == "fit" and (target := default_target(rows)):
             _print_target(target, kind, size)
     return {"kind": kind, "texels_per_side": size, "grid": grid.to_json(), "samples": samples,
-            "rows": rows, "default_target": default_target(rows)}
+            "rows": rows, "default_target": target}
 
 
 def _scale_point(kind: str, size: int, quality: float, out) -> None:
