@@ -4,6 +4,7 @@ lost connections, spreading over several URLs, errors, and the command line."""
 from __future__ import annotations
 
 import asyncio
+import socket
 import subprocess
 import sys
 import threading
@@ -167,6 +168,71 @@ def test_async_client_retries():
                                backoff_s=0.001) as client:
             return await client.evaluate("first", x)
     np.testing.assert_array_equal(asyncio.run(run()), farm.reference(x))
+
+
+class CutAfterHeader:
+    """A loopback HTTP server whose first answer is cut after its header: what a client behind
+    nginx sees when a replica dies between sending its header and its body (nginx has passed
+    the header on, so it cannot move the request). Later answers are whole."""
+
+    def __init__(self):
+        self.ev = Scripted({}).ev
+        self.listener = socket.create_server(("127.0.0.1", 0))
+        self.url = f"http://127.0.0.1:{self.listener.getsockname()[1]}"
+        self.requests = 0
+        threading.Thread(target=self._serve, daemon=True).start()
+
+    def _serve(self) -> None:
+        while True:
+            try:
+                conn, _ = self.listener.accept()
+            except OSError:  # closed
+                return
+            with conn, conn.makefile("rb") as stream:
+                while (answer := self._answer(stream)) is not None:
+                    conn.sendall(answer)
+                    if self.requests == 1:
+                        break  # the header is out, the body never comes
+
+    def _answer(self, stream) -> bytes | None:
+        head = {}
+        if not (line := stream.readline()):
+            return None
+        target = line.split()[1].decode()
+        while (line := stream.readline()) not in (b"\r\n", b""):
+            name, _, value = line.decode().partition(":")
+            head[name.strip().lower()] = value.strip()
+        body = stream.read(int(head["content-length"]))
+        self.requests += 1
+        material = httpx.URL(target).params["material"]
+        rgb = self.ev.evaluate(material, np.frombuffer(body, np.float32).reshape(-1, 6)).tobytes()
+        header = (f"HTTP/1.1 200 OK\r\ncontent-type: application/octet-stream\r\n"
+                  f"content-length: {len(rgb)}\r\n\r\n").encode()
+        return header if self.requests == 1 else header + rgb
+
+    def close(self) -> None:
+        self.listener.close()
+
+
+@pytest.mark.parametrize("kind", ["sync", "async"])
+def test_an_answer_cut_after_its_header_is_retried(kind):
+    """httpx raises RemoteProtocolError when the connection closes before the body: the client
+    counts it as a lost connection and sends the chunk again."""
+    server = CutAfterHeader()
+    x = random_coords(2048, seed=8)
+    try:
+        if kind == "sync":
+            with Client(server.url, backoff_s=0.001) as client:
+                got = client.evaluate("first", x)
+        else:
+            async def run():
+                async with AsyncClient(server.url, backoff_s=0.001) as client:
+                    return await client.evaluate("first", x)
+            got = asyncio.run(run())
+    finally:
+        server.close()
+    np.testing.assert_array_equal(got, server.ev.evaluate("first", x))
+    assert server.requests == 2
 
 
 def test_command_line(served, tmp_path):

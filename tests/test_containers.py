@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import base64
 import json
+import logging
 import os
 import re
 import statistics
@@ -33,6 +34,7 @@ from tritonclient.utils import InferenceServerException
 import yaml
 
 from conftest import assert_matches_reference
+from mlvq.clients import Client
 from mlvq.service.testing import ATOL, RTOL, Reference, free_port, write_material_set
 from mlvq.testing import random_coords
 
@@ -337,47 +339,99 @@ class LoadResult:
     lost: list[str] = field(default_factory=list)
     latencies: list[float] = field(default_factory=list)
     by_protocol: Counter = field(default_factory=Counter)
-    grpc_retried: Counter = field(default_factory=Counter)  # by the reason
+    retried: Counter = field(default_factory=Counter)  # by the client, by protocol and reason
     lock: threading.Lock = field(default_factory=threading.Lock)
 
-
-# nginx retries a gRPC call only while nothing of it has been sent: its gRPC proxy streams the
-# request body and never keeps it (unlike HTTP, where request buffering keeps it), and a gRPC
-# status comes in trailers nginx does not read. So a call cut by a killed replica, or answered
-# "not ready" by a replica that has just restarted, comes back UNAVAILABLE; gRPC clients retry
-# UNAVAILABLE (an evaluation is idempotent) with backoff, up to this many attempts (a call cut
-# by a killed replica can itself take a while to fail: the budget counts attempts, not time).
-GRPC_ATTEMPTS = 8
+    def count_retry(self, protocol: str, reason: str) -> None:
+        with self.lock:
+            self.retried[f"{protocol}: {reason[:60]}"] += 1
 
 
-def grpc_infer(client: tgrpc.InferenceServerClient, material: str, x: np.ndarray,
-               result: LoadResult) -> np.ndarray:
+# nginx moves an attempt to another replica only while nothing of its answer has reached the
+# client. An answer cut after that (a replica killed between sending its header and its body,
+# which nginx has already passed on) reaches the client broken; so does a gRPC call cut at any
+# point, since nginx's gRPC proxy keeps no request body, and a gRPC "not ready" from a replica
+# that has just restarted (its status is in trailers nginx does not read). Clients retry these
+# (an evaluation is idempotent) with backoff, up to this many attempts: mlvq's own Client for
+# REST, and the loop below for v2 HTTP and gRPC (a call cut by a killed replica can itself take
+# a while to fail: the budget counts attempts, not time).
+ATTEMPTS = 8
+
+
+class _CountClientRetries(logging.Handler):
+    """Counts the retries mlvq's Client logs, as REST retries of `result`."""
+
+    def __init__(self, result: LoadResult):
+        super().__init__(logging.INFO)
+        self.result = result
+
+    def emit(self, record: logging.LogRecord) -> None:
+        if record.msg.startswith("retrying") and record.args:
+            # the outcome reads "URL: Error: message" for a lost connection, "HTTP 502: ..." else
+            self.result.count_retry("rest", str(record.args[-1]).split("/evaluate: ")[-1])
+
+
+def with_retries(protocol: str, call: Callable[[], np.ndarray],
+                 retriable: Callable[[Exception], str | None], result: LoadResult) -> np.ndarray:
+    """`call()`, tried again with backoff while `retriable(exc)` names a reason."""
     delay = 0.05
-    for attempt in range(1, GRPC_ATTEMPTS + 1):
-        inp = tgrpc.InferInput("COORDS", list(x.shape), "FP32")
-        inp.set_data_from_numpy(x)
+    for attempt in range(1, ATTEMPTS + 1):
         try:
-            return client.infer(material, [inp], client_timeout=120).as_numpy("RGB")
-        except InferenceServerException as exc:
-            if exc.status() != "StatusCode.UNAVAILABLE" or attempt == GRPC_ATTEMPTS:
+            return call()
+        except Exception as exc:
+            reason = retriable(exc)
+            if reason is None or attempt == ATTEMPTS:
                 raise
-            with result.lock:
-                result.grpc_retried[exc.message()[:60]] += 1
+            result.count_retry(protocol, reason)
         time.sleep(delay)
         delay = min(2 * delay, 1.0)
     raise AssertionError("unreachable")
 
 
+def grpc_retriable(exc: Exception) -> str | None:
+    if isinstance(exc, InferenceServerException) and exc.status() == "StatusCode.UNAVAILABLE":
+        return exc.message()
+    return None
+
+
+def http_retriable(exc: Exception) -> str | None:
+    return f"{type(exc).__name__}" if isinstance(exc, httpx.TransportError) else None
+
+
+def v2_http_infer(client: httpx.Client, url: str, material: str, x: np.ndarray) -> np.ndarray:
+    inp = thttp.InferInput("COORDS", list(x.shape), "FP32")
+    inp.set_data_from_numpy(x, binary_data=True)
+    out = thttp.InferRequestedOutput("RGB", binary_data=True)
+    body, json_size = thttp.InferenceServerClient.generate_request_body([inp], outputs=[out])
+    r = client.post(f"{url}/v2/models/{material}/infer", content=body,
+                    headers={"Inference-Header-Content-Length": str(json_size)})
+    assert r.status_code == 200, f"{r.status_code} {r.text[:200]}"
+    return thttp.InferenceServerClient.parse_response_body(
+        r.content, header_length=int(r.headers["Inference-Header-Content-Length"])
+    ).as_numpy("RGB")
+
+
+def grpc_infer(client: tgrpc.InferenceServerClient, material: str, x: np.ndarray) -> np.ndarray:
+    inp = tgrpc.InferInput("COORDS", list(x.shape), "FP32")
+    inp.set_data_from_numpy(x)
+    return client.infer(material, [inp], client_timeout=120).as_numpy("RGB")
+
+
 def drive(s: Stack, pool: list[tuple[str, np.ndarray, np.ndarray]], seconds: float,
           workers: int) -> LoadResult:
     """`workers` closed loops (one request in flight each: bounded load) for `seconds`, cycling
-    REST /evaluate, v2 HTTP infer (binary) and gRPC infer through nginx; every answer is compared
-    with the reference. HTTP clients retry nothing (nginx does); gRPC ones retry UNAVAILABLE."""
+    REST /evaluate (through mlvq's Client), v2 HTTP infer (binary) and gRPC infer through nginx;
+    every answer is compared with the reference. Each protocol's client retries a cut answer."""
     result = LoadResult()
     stop = time.monotonic() + seconds
+    client_log = logging.getLogger("mlvq.clients.client")
+    counter, level = _CountClientRetries(result), client_log.level
+    client_log.addHandler(counter)
+    client_log.setLevel(logging.INFO)
 
     def loop(k: int) -> None:
         rng = np.random.default_rng(k)
+        rest = Client(s.url, timeout=120, retries=ATTEMPTS - 1, max_backoff_s=1.0)
         client = httpx.Client(timeout=120)
         grpc = tgrpc.InferenceServerClient(f"127.0.0.1:{s.grpc_port}")
         n = k
@@ -388,21 +442,13 @@ def drive(s: Stack, pool: list[tuple[str, np.ndarray, np.ndarray]], seconds: flo
             t0 = time.perf_counter()
             try:
                 if protocol == "rest":
-                    got = rest_evaluate(s.url, material, x, client=client)
+                    got = rest.evaluate(material, x)
                 elif protocol == "v2":
-                    inp = thttp.InferInput("COORDS", list(x.shape), "FP32")
-                    inp.set_data_from_numpy(x, binary_data=True)
-                    out = thttp.InferRequestedOutput("RGB", binary_data=True)
-                    body, json_size = thttp.InferenceServerClient.generate_request_body(
-                        [inp], outputs=[out])
-                    r = client.post(f"{s.url}/v2/models/{material}/infer", content=body,
-                                    headers={"Inference-Header-Content-Length": str(json_size)})
-                    assert r.status_code == 200, f"{r.status_code} {r.text[:200]}"
-                    got = thttp.InferenceServerClient.parse_response_body(
-                        r.content, header_length=int(r.headers["Inference-Header-Content-Length"])
-                    ).as_numpy("RGB")
+                    got = with_retries("v2", lambda: v2_http_infer(client, s.url, material, x),
+                                       http_retriable, result)
                 else:
-                    got = grpc_infer(grpc, material, x, result)
+                    got = with_retries("grpc", lambda: grpc_infer(grpc, material, x),
+                                       grpc_retriable, result)
             except Exception as exc:  # a lost answer: recorded, the test fails at the end
                 with result.lock:
                     result.lost.append(f"{protocol}: {type(exc).__name__}: {str(exc)[:200]}")
@@ -419,12 +465,17 @@ def drive(s: Stack, pool: list[tuple[str, np.ndarray, np.ndarray]], seconds: flo
                     result.wrong.append(f"{protocol} {material}: {got.shape}")
         grpc.close()
         client.close()
+        rest.close()
 
     threads = [threading.Thread(target=loop, args=(k,), daemon=True) for k in range(workers)]
     for t in threads:
         t.start()
-    for t in threads:
-        t.join(seconds + 180)
+    try:
+        for t in threads:
+            t.join(seconds + 180)
+    finally:
+        client_log.removeHandler(counter)
+        client_log.setLevel(level)
     return result
 
 
@@ -470,8 +521,8 @@ def test_replicas_behind_nginx_lose_no_answer_when_one_is_killed(stack):
           f"{result.rows / elapsed:,.0f} rows/s, p50 {p(0.5):.1f} ms, p99 {p(0.99):.1f} ms, "
           f"mean {1000 * statistics.fmean(lat):.1f} ms\n"
           f"  lost {len(result.lost)}, wrong {len(result.wrong)}; nginx moved {len(moved)} "
-          f"failed attempts to another replica; gRPC calls retried by the client "
-          f"{sum(result.grpc_retried.values())} {dict(result.grpc_retried)}\n  "
+          f"failed attempts to another replica; clients retried {sum(result.retried.values())} "
+          f"{dict(result.retried)}\n  "
           + "\n  ".join(events))
     assert not result.lost, (result.lost[:5], moved[-5:])
     assert not result.wrong, result.wrong[:5]
