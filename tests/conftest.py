@@ -7,6 +7,7 @@ rest runs on the NumPy reference.
 
 from __future__ import annotations
 
+import gc
 import os
 
 import numpy as np
@@ -45,6 +46,15 @@ def device(request) -> Device:
     if request.param is None:  # no platform: the collection hook has skipped every user
         pytest.skip(f"needs an OpenCL device: {NO_DEVICE}")
     return Device(request.param)
+
+
+@pytest.fixture
+def collect_garbage_here():
+    """tritonclient.http's client joins its gevent pool in __del__, which raises when the cyclic
+    GC happens to collect it in another thread (a server's); a client kept in a cycle (an
+    exception's traceback) is collected after its test, in the test's thread."""
+    yield
+    gc.collect()
 
 
 def assert_matches_reference(got: np.ndarray, ref: np.ndarray, what: str = "",

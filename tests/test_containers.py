@@ -46,7 +46,8 @@ COORDS = np.load(VECTORS / "coords.npy")
 UNSUPPORTED = 3  # containers.sh: this host cannot run containers
 READY_S = 240    # a cold start compiles the kernels with PoCL, on CPUs other tests share
 
-pytestmark = [pytest.mark.container, pytest.mark.slow]
+pytestmark = [pytest.mark.container, pytest.mark.slow,
+              pytest.mark.usefixtures("collect_garbage_here")]
 
 
 def sh(*args: object, timeout: float = 120, check: bool = True,

@@ -21,6 +21,8 @@ from mlvq.service.server import ServerThread
 from mlvq.service.testing import Reference, available_backend, write_material_set
 from mlvq.testing import random_coords
 
+pytestmark = pytest.mark.usefixtures("collect_garbage_here")
+
 N = 1000
 OUT_BYTES = N * 12 + 48  # the output region, with room for an offset
 

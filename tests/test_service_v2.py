@@ -19,6 +19,8 @@ from mlvq.service.server import ServerThread
 from mlvq.service.testing import Reference, available_backend, write_material_set
 from mlvq.testing import random_coords
 
+pytestmark = pytest.mark.usefixtures("collect_garbage_here")
+
 
 @pytest.fixture(scope="module")
 def served(tmp_path_factory):
