@@ -459,12 +459,11 @@ class Compressor:
             raise ValueError(f"material {name!r}: {len(e4)} texels given for {width}x{height}")
         self.materials[name] = Material(name, _index(e4).reshape(height, width),
                                         s6.reshape(height, width), float(rgb_scale))
-        seconds = time.perf_counter() - t0
-        stats = {"texels": height * width, "seconds": round(seconds, 3),
-                 "us_per_texel": round(1e6 * seconds / (height * width), 1), "new_entries": new}
+        # the file holds no timing, so the same sources and settings give the same bytes
+        stats = {"texels": height * width, "new_entries": new}
         self.stats[name] = stats
         log.info("compressed %s: %d texels in %.1f s, new entries %s", name, height * width,
-                 seconds, new)
+                 time.perf_counter() - t0, new)
         return stats
 
     def _prepare(self, values: np.ndarray) -> np.ndarray:

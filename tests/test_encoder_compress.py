@@ -170,12 +170,15 @@ def test_shared_codebooks_for_several_materials(weave):
 
 
 def test_compression_is_deterministic(weave):
+    """The same source and settings give the same file, byte for byte (it holds no timing)."""
     s = Settings(grid=GRID, color_model="ycbcr", thresholds=Thresholds.from_quality(0.5, "ycbcr"),
                  resample="sample")
-    a, b = compress_btfs({"w": weave}, s), compress_btfs({"w": weave}, s)
-    for name in ("p4_index", "p3_scale", "p2_index", "p1", "i1", "c"):
-        np.testing.assert_array_equal(a.codebook(name), b.codebook(name))
-    np.testing.assert_array_equal(a.materials["w"].p6_scale, b.materials["w"].p6_scale)
+    files = []
+    for _ in range(2):
+        out = io.BytesIO()
+        compress_btfs({"w": weave}, s).write(out)
+        files.append(out.getvalue())
+    assert files[0] == files[1]
 
 
 def test_delta_e2000_reference_pairs():
