@@ -26,7 +26,6 @@ import argparse
 import json
 import logging
 import multiprocessing
-import resource
 import sys
 import time
 from pathlib import Path
@@ -34,6 +33,7 @@ from queue import Empty
 
 import numpy as np
 
+from mlvq.bench.memory import peak_rss_mb
 from mlvq.encoder.btf import BTF
 from mlvq.encoder.compress import DEFAULT_GRID, DEFAULT_QUALITY, Compressor, Settings, Thresholds, \
     compress_btfs, rgb_scale_for
@@ -184,20 +184,6 @@ def _scale_point(kind: str, size: int, quality: float, out) -> None:
              "measured": material_errors(mset, btf.name, btf, SAMPLES),
              "heldout": synthetic_heldout_errors(mset, btf.name, btf),
              "peak_rss_mb": peak_rss_mb()})
-
-
-def peak_rss_mb() -> float:
-    """This process's own peak resident memory. Linux keeps ru_maxrss across fork and exec, so
-    a spawned child would report its parent's peak if that were larger; VmHWM belongs to the
-    process's own address space. ru_maxrss where there is no /proc."""
-    try:
-        with open("/proc/self/status") as status:
-            for line in status:
-                if line.startswith("VmHWM:"):
-                    return int(line.split()[1]) / 1024
-    except OSError:
-        pass
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
 
 def _result(queue, proc, size: int) -> dict:

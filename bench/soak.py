@@ -25,6 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
+from mlvq.bench.memory import rss_bytes
 from mlvq.bench.report import Column, Table, write_json
 from mlvq.bench.service import Server, add_server_arguments, bench_material
 from mlvq.cli import add_command
@@ -161,13 +162,6 @@ def client(port: int, material: str, pool: list, bad: list, tally: Tally, stop: 
 def _drain(stream, count: list[int]) -> None:
     for _ in stream:
         count[0] += 1
-
-
-def rss_bytes(pid: int) -> int:
-    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-        if line.startswith("VmRSS:"):
-            return int(line.split()[1]) * 1024
-    return 0
 
 
 COLUMNS = (Column("elapsed_s", "elapsed s", ".0f"), Column("requests", "answers", ",d"),

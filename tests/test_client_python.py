@@ -99,12 +99,16 @@ def test_client_errors_are_not_retried(served):
 
 # -- retries and several servers, against a scripted transport -----------------------------------
 
+def farm_evaluator():
+    """What the fake servers below answer with: the NumPy reference on a random material set."""
+    return make_evaluator(random_material_set(3), "numpy", dtype=np.float32)
+
+
 class Scripted:
     """A fake farm of servers: per host, a list of failures to give before answering."""
 
     def __init__(self, failures: dict[str, list[str]]):
-        mset = random_material_set(3)
-        self.ev = make_evaluator(mset, "numpy", dtype=np.float32)
+        self.ev = farm_evaluator()
         self.failures = {h: list(f) for h, f in failures.items()}
         self.hits: list[str] = []
         self.lock = threading.Lock()
@@ -176,7 +180,7 @@ class CutAfterHeader:
     the header on, so it cannot move the request). Later answers are whole."""
 
     def __init__(self):
-        self.ev = Scripted({}).ev
+        self.ev = farm_evaluator()
         self.listener = socket.create_server(("127.0.0.1", 0))
         self.url = f"http://127.0.0.1:{self.listener.getsockname()[1]}"
         self.requests = 0

@@ -376,17 +376,17 @@ def with_retries(protocol: str, call: Callable[[], np.ndarray],
                  retriable: Callable[[Exception], str | None], result: LoadResult) -> np.ndarray:
     """`call()`, tried again with backoff while `retriable(exc)` names a reason."""
     delay = 0.05
-    for attempt in range(1, ATTEMPTS + 1):
+    for _ in range(ATTEMPTS - 1):
         try:
             return call()
         except Exception as exc:
             reason = retriable(exc)
-            if reason is None or attempt == ATTEMPTS:
+            if reason is None:
                 raise
             result.count_retry(protocol, reason)
         time.sleep(delay)
         delay = min(2 * delay, 1.0)
-    raise AssertionError("unreachable")
+    return call()  # the last attempt: its error is the caller's
 
 
 def grpc_retriable(exc: Exception) -> str | None:
@@ -396,7 +396,7 @@ def grpc_retriable(exc: Exception) -> str | None:
 
 
 def http_retriable(exc: Exception) -> str | None:
-    return f"{type(exc).__name__}" if isinstance(exc, httpx.TransportError) else None
+    return type(exc).__name__ if isinstance(exc, httpx.TransportError) else None
 
 
 def v2_http_infer(client: httpx.Client, url: str, material: str, x: np.ndarray) -> np.ndarray:

@@ -131,7 +131,7 @@ def test_rd_bench_judges_the_default_quality_against_its_target():
 def test_rd_bench_peak_memory_is_the_childs_own():
     import multiprocessing
 
-    from mlvq.bench.rate_distortion import peak_rss_mb
+    from mlvq.bench.memory import peak_rss_mb
 
     ballast = np.ones(200 * 2 ** 20 // 8)          # the parent holds 200 MB more than a child
     ctx = multiprocessing.get_context("spawn")
