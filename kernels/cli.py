@@ -99,8 +99,12 @@ def info(mset: MaterialSet) -> dict:
         for directions, per_texel in (("grid", grid_values), ("81x81", 81 * 81)):
             figures[f"{source}, {directions}"] = compression_ratio(
                 texels * per_texel * bytes_per_value, stored)
+    btfbase_bytes = mset.info.get("btfbase", {}).get("quantized_bytes") \
+        if isinstance(mset.info.get("btfbase"), dict) else None
     return {
         "color_model": mset.color_model, "grid": g.to_json(),
+        "output_transfer": mset.output_transfer, "azimuth_sign": mset.azimuth_sign,
+        "file_bytes": stored, "btfbase_bytes": btfbase_bytes,
         "materials": [{"name": m.name, "width": m.width, "height": m.height,
                        "rgb_scale": m.rgb_scale} for m in mset.materials.values()],
         "rows": {n: int(mset.codebook(n).shape[0]) for n in ROW_MEMBERS.values()},
@@ -121,7 +125,10 @@ def cmd_info(args: argparse.Namespace) -> int:
         return 0
     g = data["grid"]
     print(f"{args.file}: colour model {data['color_model']}, grid phi_v {g['n_phi']} x theta_v "
-          f"{g['n_theta']} x alpha {g['n_alpha']} x beta {g['n_beta']} ({g['beta_spacing']} spacing)")
+          f"{g['n_theta']} x alpha {g['n_alpha']} x beta {g['n_beta']} ({g['beta_spacing']} spacing"
+          + (f", {g['beta_interpolation']} luminance" if "beta_interpolation" in g else "")
+          + (f", {data['output_transfer']} output" if data["output_transfer"] != "linear" else "")
+          + (", azimuths negated" if data["azimuth_sign"] < 0 else "") + ")")
     for m in data["materials"]:
         print(f"  material {m['name']}: {m['width']} x {m['height']} texels, rgb_scale {m['rgb_scale']:g}")
     print("  rows: " + ", ".join(f"{k} {v}" for k, v in data["rows"].items()))
@@ -129,6 +136,9 @@ def cmd_info(args: argparse.Namespace) -> int:
     for level, nbytes in data["bytes_per_level"].items():
         print(f"    {level:3s} {nbytes:>12,d}  {100 * nbytes / data['bytes']:5.1f} %")
     print(f"    all {data['bytes']:>12,d}")
+    if data["btfbase_bytes"] is not None:  # an imported BTFbase folder: its own figure beside ours
+        print(f"  size: BTFbase's quantized database {data['btfbase_bytes']:,d} bytes (its "
+              f"quantreport.txt); this as .mlvq {data['file_bytes']:,d} bytes")
     print("  compression ratio (source / file bytes):")
     for what, ratio in data["compression_ratio"].items():
         print(f"    {what:18s} {format_ratio(ratio)}")

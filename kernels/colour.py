@@ -61,6 +61,88 @@ def _yuv_from_rgb(rgb: np.ndarray) -> np.ndarray:
     return np.stack([y, up, vp], axis=-1)
 
 
+# BTFbase's studio-swing BT.601 YCbCr on 8-bit values (Y offset 16, chroma offsets 128), as its
+# CIELab.cpp converts it: RGB = Y' * YCC_Y + (Cb, Cr) * YCC_C - YCC_OFFSET / divisor
+BT_YCC_Y = 1.1643828
+BT_YCC_CR_R, BT_YCC_CB_G, BT_YCC_CR_G, BT_YCC_CB_B = 1.5960273, -0.39176172, -0.81296875, 2.0172344
+BT_YCC_OFFSET = (-222.921, 135.576, -276.836)
+BT_UNIT_DIVISOR = 256.0  # codeBtf folders hold values on 0..1: offsets and XYZ divided by 256
+# BTFbase's HDR model: Mantiuk et al.'s luma (MPI-I-2005) and 410 u'v', through its own 4-digit
+# XYZ -> RGB matrix, clamped at 0 and sRGB-encoded per node (as its LogLuv2Rgb does)
+MANTIUK_L1, MANTIUK_L2 = 98.381, 1204.7
+MANTIUK_A, MANTIUK_B, MANTIUK_C, MANTIUK_D, MANTIUK_E = 0.056968, 7.3014e-30, 884.17, 9.9872, 32.994
+MANTIUK_F = 0.0047811
+BT_XYZ_TO_RGB = np.array([[3.2406, -1.5372, -0.4986], [-0.9689, 1.8758, 0.0415],
+                          [0.0557, -0.2040, 1.0570]])
+
+
+def _btfbase_ycbcr(divisor: float):
+    offset = np.array(BT_YCC_OFFSET) / divisor
+    m = np.array([[BT_YCC_Y, 0.0, BT_YCC_CR_R], [BT_YCC_Y, BT_YCC_CB_G, BT_YCC_CR_G],
+                  [BT_YCC_Y, BT_YCC_CB_B, 0.0]])
+
+    def to_rgb(y, cb, cr):
+        dt = np.result_type(y, cb, cr)
+        k = lambda x: dt.type(x)  # noqa: E731
+        return np.stack([y * k(BT_YCC_Y) + cr * k(BT_YCC_CR_R) + k(offset[0]),
+                         y * k(BT_YCC_Y) + cb * k(BT_YCC_CB_G) + cr * k(BT_YCC_CR_G) + k(offset[1]),
+                         y * k(BT_YCC_Y) + cb * k(BT_YCC_CB_B) + k(offset[2])], axis=-1)
+
+    def from_rgb(rgb):
+        return (rgb - offset) @ np.linalg.inv(m).T
+
+    constants = {"BT_YCC_Y": BT_YCC_Y, "BT_YCC_CR_R": BT_YCC_CR_R, "BT_YCC_CB_G": BT_YCC_CB_G,
+                 "BT_YCC_CR_G": BT_YCC_CR_G, "BT_YCC_CB_B": BT_YCC_CB_B,
+                 **{f"BT_YCC_OFFSET_{c}": offset[k] for k, c in enumerate("RGB")}}
+    return to_rgb, from_rgb, constants
+
+
+def _mantiuk_luminance(luma: np.ndarray) -> np.ndarray:
+    dt = luma.dtype
+    k = lambda x: dt.type(x)  # noqa: E731
+    mid = k(MANTIUK_B) * np.power(np.maximum(luma + k(MANTIUK_C), k(0)), k(MANTIUK_D))
+    return np.where(luma < k(MANTIUK_L1), k(MANTIUK_A) * luma,
+                    np.where(luma < k(MANTIUK_L2), mid, k(MANTIUK_E) * np.exp(k(MANTIUK_F) * luma)))
+
+
+def _btfbase_logluv(divisor: float):
+    def to_rgb(luma, up, vp):
+        dt = np.result_type(luma, up, vp)
+        k = lambda x: dt.type(x)  # noqa: E731
+        y = _mantiuk_luminance(np.asarray(luma, dt))
+        ok = vp > 0
+        sv = np.where(ok, vp, k(1))
+        x = np.where(ok, k(9.0 / 4.0) * up / sv * y, k(0))
+        z = np.where(ok, y * (k(3.0 * 410.0) / sv - k(5)) - x / k(3), k(0))
+        xyz = np.stack([x, y, z], axis=-1) / k(divisor)
+        rgb = np.maximum(xyz @ BT_XYZ_TO_RGB.T.astype(dt), k(0))
+        return srgb_encode(rgb)
+
+    def from_rgb(rgb):
+        xyz = srgb_to_linear(rgb) @ np.linalg.inv(BT_XYZ_TO_RGB).T * divisor
+        x, y, z = xyz[..., 0], xyz[..., 1], xyz[..., 2]
+        luma = np.where(y < 5.6046, 17.554 * y, np.where(
+            y < 10469.0, 826.81 * np.power(np.maximum(y, 1e-30), 0.10013) - 884.17,
+            209.0 * np.log(np.maximum(y, 1e-30)) - 731.28))
+        den = x + 15 * y + 3 * z
+        safe = np.where(den > 1e-30, den, 1.0)
+        return np.stack([luma, np.where(den > 1e-30, 410 * 4 * x / safe, 410 * 4 * 0.9502 / 19.2172),
+                         np.where(den > 1e-30, 410 * 9 * y / safe, 410 * 9 / 19.2172)], axis=-1)
+
+    constants = {"MANTIUK_L1": MANTIUK_L1, "MANTIUK_L2": MANTIUK_L2, "MANTIUK_A": MANTIUK_A,
+                 "MANTIUK_B": MANTIUK_B, "MANTIUK_C": MANTIUK_C, "MANTIUK_D": MANTIUK_D,
+                 "MANTIUK_E": MANTIUK_E, "MANTIUK_F": MANTIUK_F, "BT_XYZ_DIVISOR": divisor,
+                 **{f"BT_XYZ_{row}{k}": BT_XYZ_TO_RGB[r, k]
+                    for r, row in enumerate("RGB") for k in range(3)}}
+    return to_rgb, from_rgb, constants
+
+
+def _btfbase_model(name: str, summary: str, factory, kernel_function: str,
+                   divisor: float) -> "ColourModel":
+    to_rgb, from_rgb, constants = factory(divisor)
+    return ColourModel(name, summary, to_rgb, from_rgb, kernel_function, constants)
+
+
 @dataclass(frozen=True)
 class ColourModel:
     name: str
@@ -82,6 +164,14 @@ COLOUR_MODELS: dict[str, ColourModel] = {m.name: m for m in (
                 _yuv_to_rgb, _yuv_from_rgb, "yuv_to_rgb",
                 {"YUV_V_MIN": V_MIN, **{f"XYZ_{row}{k}": XYZ_TO_RGB[r, k]
                                         for r, row in enumerate("RGB") for k in range(3)}}),
+    _btfbase_model("btfbase_ycbcr", "BTFbase's studio-swing BT.601 YCbCr on 0..255 (LDR folders)",
+                   _btfbase_ycbcr, "btfbase_ycbcr_to_rgb", 1.0),
+    _btfbase_model("btfbase_ycbcr_unit", "btfbase_ycbcr on 0..1 (codeBtf folders)",
+                   _btfbase_ycbcr, "btfbase_ycbcr_to_rgb", BT_UNIT_DIVISOR),
+    _btfbase_model("btfbase_logluv", "BTFbase's HDR model: Mantiuk luma, 410 u'v', sRGB-encoded "
+                   "per node (HDR folders)", _btfbase_logluv, "btfbase_logluv_to_rgb", 1.0),
+    _btfbase_model("btfbase_logluv_unit", "btfbase_logluv with XYZ / 256 (codeBtf HDR folders)",
+                   _btfbase_logluv, "btfbase_logluv_to_rgb", BT_UNIT_DIVISOR),
 )}
 COLOR_MODELS = tuple(COLOUR_MODELS)  # the names the .mlvq header may give
 
@@ -105,12 +195,33 @@ def from_rgb(model: str, rgb: np.ndarray) -> np.ndarray:
 
 # -- the sRGB transfer curve (IEC 61966-2-1) ---------------------------------------------------
 
+def srgb_decode(x: np.ndarray) -> np.ndarray:
+    """The sRGB decoding in x's float dtype, unclipped (values past 1 follow the power law)."""
+    dt = x.dtype
+    return np.where(x <= dt.type(0.04045), x / dt.type(12.92),
+                    np.power((np.maximum(x, dt.type(0)) + dt.type(0.055)) / dt.type(1.055),
+                             dt.type(2.4)))
+
+
+def srgb_encode(x: np.ndarray) -> np.ndarray:
+    """The sRGB encoding in x's float dtype, unclipped; x >= 0."""
+    dt = x.dtype
+    return np.where(x <= dt.type(0.0031308), dt.type(12.92) * x,
+                    dt.type(1.055) * np.power(x, dt.type(1 / 2.4)) - dt.type(0.055))
+
+
 def srgb_to_linear(x: np.ndarray) -> np.ndarray:
-    x = np.asarray(x, np.float64)
-    return np.where(x <= 0.04045, x / 12.92, ((x + 0.055) / 1.055) ** 2.4)
+    return srgb_decode(np.asarray(x, np.float64))
 
 
 def linear_to_srgb(x: np.ndarray) -> np.ndarray:
     """Linear values, clipped to [0, 1], to the sRGB-encoded [0, 1] range."""
-    x = np.clip(np.asarray(x, np.float64), 0.0, 1.0)
-    return np.where(x <= 0.0031308, 12.92 * x, 1.055 * x ** (1 / 2.4) - 0.055)
+    return srgb_encode(np.clip(np.asarray(x, np.float64), 0.0, 1.0))
+
+
+# what the decode applies to its final RGB (docs/specification.md section 4): the kernel's
+# OUTPUT_SRGB selects the sRGB decoding
+OUTPUT_TRANSFERS: dict[str, Callable[[np.ndarray], np.ndarray]] = {
+    "linear": lambda x: x,
+    "srgb": srgb_decode,
+}

@@ -172,8 +172,14 @@ def _f32_literal(x: float) -> str:
 def _common_defines(mset: MaterialSet) -> dict[str, str]:
     g = mset.grid
     d = {"N_PHI": str(g.n_phi), "N_THETA": str(g.n_theta), "N_ALPHA": str(g.n_alpha),
-         "N_BETA": str(g.n_beta), "BETA_SINE": str(int(g.beta_spacing == "sine")),
+         "N_BETA": str(g.n_beta), "BETA_SINE": str(int(g.beta_spacing in ("sine", "sine_nodes"))),
+         "BETA_SINE_NODES": str(int(g.beta_spacing == "sine_nodes")),
+         "HERMITE_BETA": str(int(g.beta_interpolation == "hermite")),
+         "AZIMUTH_SIGN": _f32_literal(mset.azimuth_sign),
+         "OUTPUT_SRGB": str(int(mset.output_transfer == "srgb")),
          "HORIZON_THETA": _f32_literal(pm.horizon_limit(np.float32))}
+    if g.beta_spacing == "sine_nodes":
+        d["BETA_NODES"] = ",".join(_f32_literal(b) for b in pm.beta_samples(g.n_beta, g.beta_spacing))
     for name, value in colour.colour_model(mset.color_model).defines().items():
         d[name] = value if isinstance(value, str) else _f32_literal(value)
     # float pairs (hi + lo) for the kernel's exact products and comparisons

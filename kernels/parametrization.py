@@ -216,16 +216,58 @@ class BetaSpacing(NamedTuple):
 
 
 # the grid's beta_spacing values (docs/specification.md section 3); the kernel's BETA_SINE
-# selects the sine form
+# selects the sine form, BETA_SINE_NODES the sine_nodes form. sine_nodes has the samples of
+# sine (evenly spread in sin beta) but BTFbase's weights: linear in the angle between them.
 BETA_SPACINGS: dict[str, BetaSpacing] = {
     "angle": BetaSpacing("beta", -HALF_PI, HALF_PI, lambda t: t),
     "sine": BetaSpacing("sin_beta", -1.0, 1.0, lambda t: np.arcsin(np.clip(t, -1.0, 1.0))),
+    "sine_nodes": BetaSpacing("sin_beta", -1.0, 1.0, lambda t: np.arcsin(np.clip(t, -1.0, 1.0))),
 }
+# how luminance P1 rows are interpolated along beta (chroma I1 rows always linearly)
+BETA_INTERPOLATIONS = ("linear", "hermite")
 
 
 def beta_position(q: Onion, n_beta: int, spacing: str) -> np.ndarray:
     s = BETA_SPACINGS[spacing]
-    return axis_position(getattr(q, s.field), s.lo, s.hi, n_beta)
+    t = axis_position(getattr(q, s.field), s.lo, s.hi, n_beta)
+    if spacing != "sine_nodes":
+        return t
+    # the interval from sin beta, the weight from the angle: i + (beta - b_i) / (b_i+1 - b_i)
+    i = np.minimum(np.floor(np.clip(t, 0, n_beta - 1)), n_beta - 2)
+    nodes = beta_samples(n_beta, spacing).astype(t.dtype)
+    k = i.astype(np.int64)
+    return i + (q.beta - nodes[k]) / (nodes[k + 1] - nodes[k])
+
+
+def taps_hermite(t: np.ndarray, n: int) -> Taps:
+    """BTFbase's cubic Hermite on an axis of n >= 2 samples, as three taps (i0 - 1, i0, i0 + 1)
+    with the original's tangents: m0 = (p1 - p_-1) / 2 (p1 - p0 at the first interval) and
+    m1 = (p1 - p0) / 2 (p1 - p0 at the last interval)."""
+    i0, w = linear_position(t, n)
+    one, half = np.ones((), w.dtype), np.asarray(0.5, w.dtype)
+    t2 = w * w
+    t3 = t2 * w
+    h01 = -2 * t3 + 3 * t2
+    h00 = one - h01
+    h11 = t3 - t2
+    h10 = h11 - t2 + w
+    first, last = i0 == 0, i0 == n - 2
+    m0_of_p1 = np.where(first, h10, half * h10)   # m0's share of p1 ...
+    m1 = np.where(last, h11, half * h11)          # m1 = c (p1 - p0)
+    w_prev = np.where(first, 0, -half * h10)
+    w0 = h00 - np.where(first, h10, 0) - m1
+    w1 = h01 + m0_of_p1 + m1
+    index = np.stack([np.maximum(i0 - 1, 0), i0, i0 + 1], axis=1)
+    return Taps(index, np.stack([w_prev, w0, w1], axis=1))
+
+
+def mirror_azimuths(coords: np.ndarray, layout: str) -> np.ndarray:
+    """The rows with both azimuths negated (phi_i, phi_v; the y components of w_i and w_v)."""
+    out = np.array(coords, copy=True)
+    for column in ("phi_i", "phi_v") if layout == ANGLES else ("wi.y", "wv.y"):
+        k = LAYOUT_COLUMNS[layout].index(column)
+        out[:, k] = -out[:, k]
+    return out
 
 
 def beta_samples(n_beta: int, spacing: str) -> np.ndarray:

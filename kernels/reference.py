@@ -11,7 +11,7 @@ import numpy as np
 
 from mlvq.kernels import parametrization as pm
 from mlvq.kernels.calibration import choose_quality
-from mlvq.kernels.colour import to_rgb
+from mlvq.kernels.colour import OUTPUT_TRANSFERS, to_rgb
 from mlvq.kernels.presets import float16_codebooks, get_preset
 from mlvq.materialset import MaterialSet
 
@@ -117,6 +117,8 @@ class ReferenceEvaluator:
 
     def _decode(self, s: MaterialSet, mat, coords, preset, layout) -> np.ndarray:
         g, dt = s.grid, self.dtype
+        if s.azimuth_sign < 0:
+            coords = pm.mirror_azimuths(coords, layout)
         q = pm.onion_from_coords(coords, layout, dt)
         rgb = np.zeros((coords.shape[0], 3), dt)
         rgb[~q.valid] = np.nan
@@ -131,8 +133,11 @@ class ReferenceEvaluator:
                                g.n_theta, preset.nearest_view)
         alpha = pm.taps_linear(pm.axis_position(q.alpha, -pm.HALF_PI, pm.HALF_PI, g.n_alpha),
                                g.n_alpha, preset.nearest_light)
-        beta = pm.taps_linear(pm.beta_position(q, g.n_beta, g.beta_spacing), g.n_beta,
-                              preset.nearest_light)
+        beta_t = pm.beta_position(q, g.n_beta, g.beta_spacing)
+        beta = pm.taps_linear(beta_t, g.n_beta, preset.nearest_light)
+        # luminance along beta: the Hermite's three taps, or the chroma's linear ones
+        lum_beta = pm.taps_hermite(beta_t, g.n_beta) \
+            if g.beta_interpolation == "hermite" and not preset.nearest_light else beta
 
         # Axes of the gathered arrays: [row, texel, phi_v, theta_v, alpha, beta].
         k4 = mat.p6_index.reshape(-1)[texel]                                   # [N, T]
@@ -151,8 +156,9 @@ class ReferenceEvaluator:
         wb = beta.weight[:, None, None, None, None, :].astype(dt)
         p1_row = s.p2_index[lum[..., None], ia]                                # [N, T, P, Q, A]
         s2 = s.p2_scale[lum[..., None], ia].astype(dt)
-        y_ab = s.p1[p1_row[..., None], ib].astype(dt)                          # [..., A, B]
-        y = ((y_ab * wb).sum(-1) * s2 * wa).sum(-1)                            # [N, T, P, Q]
+        y_ab = s.p1[p1_row[..., None], lum_beta.index[:, None, None, None, None, :]].astype(dt)
+        wl = lum_beta.weight[:, None, None, None, None, :].astype(dt)
+        y = ((y_ab * wl).sum(-1) * s2 * wa).sum(-1)                            # [N, T, P, Q]
         i1_row = s.i2[chroma[..., None], ia]
         c_ab = s.c[s.i1[i1_row[..., None], ib]].astype(dt)                     # [..., A, B, 2]
         c12 = ((c_ab * wb[..., None]).sum(-2) * wa[..., None]).sum(-2)        # [N, T, P, Q, 2]
@@ -162,5 +168,5 @@ class ReferenceEvaluator:
             * (phi.weight.astype(dt)[:, None, :] * s4)[..., None] \
             * (theta.weight.astype(dt)[:, None, None, :] * s3)
         value = (colour * weight[..., None]).reshape(len(rows), -1, 3).sum(1)
-        rgb[rows] = value * dt.type(mat.rgb_scale)
+        rgb[rows] = OUTPUT_TRANSFERS[s.output_transfer](value * dt.type(mat.rgb_scale))
         return rgb

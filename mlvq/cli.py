@@ -1,6 +1,7 @@
 """The `mlvq` command. Each part of the project registers its own subcommands:
 
     eval, info, devices       mlvq.kernels.cli
+    convert                   mlvq.convert            (BTFbase folders)
     serve                     mlvq.service.cli        (extra: service)
     client                    mlvq.clients.cli        (extra: client)
     render                    mlvq.clients.render     (extra: client)
@@ -26,6 +27,7 @@ from mlvq.errors import MLVQError
 # module with `register(subparsers)`, the pip extra its imports need, the subcommands it adds
 SUBCOMMAND_MODULES = (
     ("mlvq.kernels.cli", None, ("eval", "info", "devices")),
+    ("mlvq.convert", None, ("convert",)),
     ("mlvq.service.cli", "service", ("serve",)),
     ("mlvq.clients.cli", "client", ("client",)),
     ("mlvq.clients.render", "client", ("render",)),

@@ -23,6 +23,7 @@ from typing import Any, BinaryIO, Callable
 
 import numpy as np
 
+from mlvq import btfbase
 from mlvq.errors import MLVQFormatError
 from mlvq.kernels import colour, parametrization
 
@@ -30,6 +31,9 @@ FORMAT = "mlvq"
 VERSION = 1
 COLOR_MODELS = colour.COLOR_MODELS  # the registries' names
 BETA_SPACINGS = tuple(parametrization.BETA_SPACINGS)
+BETA_INTERPOLATIONS = parametrization.BETA_INTERPOLATIONS
+OUTPUT_TRANSFERS = tuple(colour.OUTPUT_TRANSFERS)
+AZIMUTH_SIGNS = (1, -1)
 MATERIAL_NAME = re.compile(r"[A-Za-z0-9._-]{1,64}")
 # docs/specification.md's pattern admits "." and "..", which as `materials/<name>/` members would step
 # out of the folder when the archive is unpacked: they are refused.
@@ -82,10 +86,14 @@ class Grid:
     n_alpha: int
     n_beta: int
     beta_spacing: str = "angle"
+    beta_interpolation: str = "linear"  # of luminance P1 rows; chroma is always linear
 
     def to_json(self) -> dict[str, Any]:
-        return {"n_phi": self.n_phi, "n_theta": self.n_theta, "n_alpha": self.n_alpha,
-                "n_beta": self.n_beta, "beta_spacing": self.beta_spacing}
+        out = {"n_phi": self.n_phi, "n_theta": self.n_theta, "n_alpha": self.n_alpha,
+               "n_beta": self.n_beta, "beta_spacing": self.beta_spacing}
+        if self.beta_interpolation != "linear":  # files without it keep their bytes
+            out["beta_interpolation"] = self.beta_interpolation
+        return out
 
 
 @dataclass
@@ -154,6 +162,8 @@ class MaterialSet:
     c: np.ndarray
     materials: dict[str, Material] = field(default_factory=dict)
     info: dict[str, Any] = field(default_factory=dict)  # informative header keys, kept verbatim
+    output_transfer: str = "linear"  # applied to the final RGB (section 4)
+    azimuth_sign: int = 1            # -1: both azimuths are negated before the decode
 
     # -- sizes -------------------------------------------------------------------------------
     def codebook(self, name: str) -> np.ndarray:
@@ -185,6 +195,7 @@ class MaterialSet:
         if self.color_model not in COLOR_MODELS:
             raise MLVQFormatError("header.json", f"color_model must be one of {COLOR_MODELS}, "
                                   f"got {self.color_model!r}")
+        _validate_decode_keys(self.output_transfer, self.azimuth_sign)
         _validate_grid(self.grid)
         g = self.grid
         dims = {"n_phi": g.n_phi, "n_theta": g.n_theta, "n_alpha": g.n_alpha, "n_beta": g.n_beta,
@@ -222,6 +233,8 @@ class MaterialSet:
         head.update({
             "format": FORMAT, "version": VERSION, "color_model": self.color_model,
             "grid": self.grid.to_json(),
+            **({"output_transfer": self.output_transfer} if self.output_transfer != "linear" else {}),
+            **({"azimuth_sign": self.azimuth_sign} if self.azimuth_sign != 1 else {}),
             "materials": [{"name": m.name, "width": m.width, "height": m.height,
                            "rgb_scale": float(m.rgb_scale)} for m in self.materials.values()],
         })
@@ -247,12 +260,16 @@ class MaterialSet:
              name: str | None = None) -> "MaterialSet":
         """Read and fully validate a `.mlvq` file (path, or a binary file object, or bytes).
         `name` is what errors about the archive as a whole call it (default: the file's name,
-        never its folder; "(archive)" for bytes), so messages do not reveal server paths."""
+        never its folder; "(archive)" for bytes), so messages do not reveal server paths.
+        A BTFbase folder (one holding all_materialInfo.txt) is imported (mlvq/btfbase.py)."""
         limits = limits or ArchiveLimits()
         if isinstance(path, (str, Path)):
             name = name or Path(path).name
+            if btfbase.is_btfbase_folder(path):
+                return btfbase.read_folder(path)
             if Path(path).is_dir():
-                raise MLVQFormatError(name, "is a folder, not an .mlvq file")
+                raise MLVQFormatError(name, "is a folder, neither an .mlvq file nor a BTFbase "
+                                      f"folder (it has no {btfbase.INFO})")
         elif isinstance(path, (bytes, bytearray, memoryview)):
             path = io.BytesIO(bytes(path))
         name = name or "(archive)"
@@ -293,12 +310,26 @@ class MaterialSet:
                         raise MLVQFormatError(member, f"shape {arr.shape} does not match the header's "
                                               f"height x width {entry['height']} x {entry['width']}")
                 materials[mname] = mat
-        info = {k: v for k, v in head.items()
-                if k not in ("format", "version", "color_model", "grid", "materials")}
+        info = {k: v for k, v in head.items() if k not in _DECODE_KEYS}
+        _validate_decode_keys(head.get("output_transfer", "linear"), head.get("azimuth_sign", 1))
         mset = cls(color_model=head.get("color_model"), grid=grid, materials=materials, info=info,
-                   **arrays)
+                   output_transfer=head.get("output_transfer", "linear"),
+                   azimuth_sign=head.get("azimuth_sign", 1), **arrays)
         mset.validate()
         return mset
+
+# header keys the decode reads (the rest are informative, kept in `info`)
+_DECODE_KEYS = ("format", "version", "color_model", "grid", "materials", "output_transfer",
+                "azimuth_sign")
+
+
+def _validate_decode_keys(transfer: Any, sign: Any) -> None:
+    if transfer not in OUTPUT_TRANSFERS:
+        raise MLVQFormatError("header.json", f"output_transfer must be one of {OUTPUT_TRANSFERS}, "
+                              f"got {_short(transfer)}")
+    if isinstance(sign, bool) or sign not in AZIMUTH_SIGNS:
+        raise MLVQFormatError("header.json", f"azimuth_sign must be 1 or -1, got {_short(sign)}")
+
 
 def default_material_path() -> Path:
     """The material that ships with the package (mlvq/data/default.mlvq, made by
@@ -422,7 +453,8 @@ def _parse_grid(head: dict[str, Any]) -> Grid:
         if not isinstance(v, int) or isinstance(v, bool):
             raise MLVQFormatError("header.json", f"grid.{key} must be an integer, got {v!r}")
         values[key] = v
-    grid = Grid(beta_spacing=g.get("beta_spacing", "angle"), **values)
+    grid = Grid(beta_spacing=g.get("beta_spacing", "angle"),
+                beta_interpolation=g.get("beta_interpolation", "linear"), **values)
     _validate_grid(grid)
     return grid
 
@@ -437,6 +469,9 @@ def _validate_grid(g: Grid) -> None:
     if g.beta_spacing not in BETA_SPACINGS:
         raise MLVQFormatError("header.json", f"grid.beta_spacing must be one of {BETA_SPACINGS}, "
                               f"got {g.beta_spacing!r}")
+    if g.beta_interpolation not in BETA_INTERPOLATIONS:
+        raise MLVQFormatError("header.json", f"grid.beta_interpolation must be one of "
+                              f"{BETA_INTERPOLATIONS}, got {_short(g.beta_interpolation)}")
 
 
 def _parse_material_entries(head: dict[str, Any]) -> list[dict[str, Any]]:

@@ -956,5 +956,6 @@ def test_not_a_zip_names_the_file_not_its_folder(tmp_path):
     assert str(info.value) == "x.mlvq: not an .mlvq file (not a ZIP archive)"
     with pytest.raises(MLVQFormatError) as info:
         MaterialSet.read(tmp_path)
-    assert str(info.value) == f"{tmp_path.name}: is a folder, not an .mlvq file"
+    assert str(info.value) == (f"{tmp_path.name}: is a folder, neither an .mlvq file nor a "
+                               "BTFbase folder (it has no all_materialInfo.txt)")
     assert str(tmp_path.parent) not in str(info.value)

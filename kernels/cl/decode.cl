@@ -10,8 +10,9 @@
  * the same bits.
  *
  * Build-time defines: VW, GROUP_SIZE (the work-group size the kernels are launched with),
- * COMPACT, the grid (N_PHI, N_THETA, N_ALPHA, N_BETA, BETA_SINE), the colour model
- * (COLOUR_TO_RGB and its constants, colour.h), the preset (BILINEAR_TEXEL,
+ * COMPACT, the grid (N_PHI, N_THETA, N_ALPHA, N_BETA, BETA_SINE, BETA_SINE_NODES, BETA_NODES,
+ * HERMITE_BETA), AZIMUTH_SIGN, the colour model (COLOUR_TO_RGB and its constants, colour.h),
+ * OUTPUT_SRGB (the final RGB sRGB-decoded), the preset (BILINEAR_TEXEL,
  * NEAREST_VIEW, NEAREST_LIGHT), LAYOUT_VECTORS and the constants of parametrization.h.
  */
 #include "colour.h"
@@ -22,6 +23,7 @@
 #define LIGHT_TAPS (NEAREST_LIGHT ? 1 : 2)
 #define TEXELS (BILINEAR_TEXEL ? 4 : 1)
 #define ENTRIES (TEXELS * VIEW_TAPS * VIEW_TAPS)  /* M entries per row */
+#define LUMINANCE_HERMITE (HERMITE_BETA && !NEAREST_LIGHT)
 
 inline floatV tap_weight(taps_t t, int k) { return k == 0 ? 1.0f - t.w : t.w; }
 inline uintV tap_index(taps_t t, int k) { return k == 0 ? t.i0 : t.i1; }
@@ -100,6 +102,9 @@ inline rgbV decode(const floatV *x, CODEBOOK_PARAMS)
         const taps_t ta = taps_linear(axis_position(q.alpha, -MLVQ_HALF_PI_F, MLVQ_HALF_PI_F, N_ALPHA),
                                       N_ALPHA, NEAREST_LIGHT);
         const taps_t tb = taps_linear(beta_position(&q), N_BETA, NEAREST_LIGHT);
+#if LUMINANCE_HERMITE
+        const hermite_t th = taps_hermite(tb, N_BETA);
+#endif
 
 #if BILINEAR_TEXEL
         floatV ws, wt;
@@ -156,11 +161,18 @@ inline rgbV decode(const floatV *x, CODEBOOK_PARAMS)
                     const floatV wb = tap_weight(tb, b);
                     const uintV ib = tap_index(tb, b);
                     floatV cb, cr;
+#if !LUMINANCE_HERMITE
                     ya += wb * load_p1(p1, p1_row[j] + ib, seen);
+#endif
                     load_i1c(i1c, i1_row[j] + ib, seen, &cb, &cr);
                     c1 += wa * wb * cb;
                     c2 += wa * wb * cr;
                 }
+#if LUMINANCE_HERMITE
+                ya = th.w_prev * load_p1(p1, p1_row[j] + th.i_prev, seen)
+                     + th.w0 * load_p1(p1, p1_row[j] + tb.i0, seen)
+                     + th.w1 * load_p1(p1, p1_row[j] + tb.i1, seen);
+#endif
                 y += wa * s2[j] * ya;
             }
             const rgbV c = to_rgb(y, c1, c2);
@@ -170,9 +182,9 @@ inline rgbV decode(const floatV *x, CODEBOOK_PARAMS)
         }
     }
     const floatV skipped = skipped_value(q.valid);
-    sum.r = select(skipped, sum.r * rgb_scale, seen);
-    sum.g = select(skipped, sum.g * rgb_scale, seen);
-    sum.b = select(skipped, sum.b * rgb_scale, seen);
+    sum.r = select(skipped, output_transfer(sum.r * rgb_scale), seen);
+    sum.g = select(skipped, output_transfer(sum.g * rgb_scale), seen);
+    sum.b = select(skipped, output_transfer(sum.b * rgb_scale), seen);
     return sum;
 }
 

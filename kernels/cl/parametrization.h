@@ -1,7 +1,9 @@
 /* Coordinates to grid positions (docs/specification.md sections 1-3), float32, VW rows at a time.
  *
  * The function of kernels/parametrization.py; see there for why each form is the stable one.
- * Build-time defines: N_PHI, N_THETA, N_ALPHA, N_BETA, BETA_SINE, LAYOUT_VECTORS,
+ * Build-time defines: N_PHI, N_THETA, N_ALPHA, N_BETA, BETA_SINE (the beta axis is sin beta),
+ * BETA_SINE_NODES (and the weights are linear in the angle between BETA_NODES, the samples'
+ * beta), AZIMUTH_SIGN (-1.0f: both azimuths negated first), LAYOUT_VECTORS,
  * HORIZON_THETA (largest float theta not below the horizon), HORIZON_SLOPE2_HI/LO and
  * POLE_SLOPE2_HI/LO (the eps^2 / (1 - eps^2) of the vectors layout's horizon and pole rules as
  * float pairs), PHI_SCALE_HI + PHI_SCALE_LO (N_PHI / 2pi as a float pair).
@@ -22,7 +24,10 @@ typedef struct {
     floatV phi_v;       /* any real angle; taps_cyclic reduces it */
     floatV theta_v;     /* [0, pi/2] */
     floatV alpha;       /* [-pi/2, pi/2] */
-    floatV beta_axis;   /* beta ("angle" spacing) or sin(beta) ("sine" spacing) */
+    floatV beta_axis;   /* beta ("angle" spacing) or sin(beta) ("sine", "sine_nodes") */
+#if BETA_SINE_NODES
+    floatV beta;        /* beta itself, for the weights of "sine_nodes" */
+#endif
     intV valid;         /* finite, theta >= 0, non-zero vectors */
     intV visible;       /* valid and not below the horizon */
 } onion_t;
@@ -90,6 +95,9 @@ inline void alpha_beta(floatV a, floatV b, floatV c, onion_t *q)
     q->beta_axis = select((floatV)(0.0f), b / norm, norm > 0.0f);
 #else
     q->beta_axis = atan2(b, h);
+#endif
+#if BETA_SINE_NODES
+    q->beta = atan2(b, h);
 #endif
 }
 
@@ -183,7 +191,8 @@ inline void load_query(const floatV *x, onion_t *q)
 {
     dirs_t d;
     scaled_dirs(x, &d);
-    const floatV ix = d.ix, iy = d.iy, iz = d.iz, vx = d.vx, vy = d.vy, vz = d.vz;
+    const floatV ix = d.ix, iy = AZIMUTH_SIGN * d.iy, iz = d.iz;
+    const floatV vx = d.vx, vy = AZIMUTH_SIGN * d.vy, vz = d.vz;
     q->valid = d.valid;
     q->visible = dirs_visible(&d);
     q->u = x[0];
@@ -204,6 +213,9 @@ inline void load_query(const floatV *x, onion_t *q)
     q->beta_axis = select((floatV)(0.0f), rb / norm, norm > 0.0f);
 #else
     q->beta_axis = atan2(rb, h);
+#endif
+#if BETA_SINE_NODES
+    q->beta = atan2(rb, h);
 #endif
 }
 #else
@@ -228,8 +240,8 @@ inline void load_query(const floatV *x, onion_t *q)
     /* Every sincos argument is small and finite in every lane (invalid lanes take 0): a vector
      * math library may choose its range reduction for all lanes at once by the largest (Sleef
      * does), and a row's value must not depend on the rows beside it. */
-    const floatV pi = select((floatV)(0.0f), reduce_huge(x[3]), q->valid);
-    const floatV pv = select((floatV)(0.0f), reduce_huge(x[5]), q->valid);
+    const floatV pi = select((floatV)(0.0f), reduce_huge(AZIMUTH_SIGN * x[3]), q->valid);
+    const floatV pv = select((floatV)(0.0f), reduce_huge(AZIMUTH_SIGN * x[5]), q->valid);
     q->u = x[0];
     q->v = x[1];
     q->theta_v = fmin(tv, MLVQ_HALF_PI_F);
@@ -302,13 +314,51 @@ inline floatV axis_position(floatV x, float lo, float hi, uint n)
     return (x - lo) * ((float)(n - 1) / (hi - lo));
 }
 
+#if BETA_SINE_NODES
+__constant float beta_nodes[N_BETA] = {BETA_NODES};
+#endif
+
 inline floatV beta_position(const onion_t *q)
 {
-#if BETA_SINE
+#if BETA_SINE_NODES
+    /* the interval from sin beta, the weight linear in the angle between its samples */
+    const floatV t = clamp(axis_position(q->beta_axis, -1.0f, 1.0f, N_BETA), 0.0f, (float)(N_BETA - 1));
+    const floatV i = fmin(floor(t), (float)(N_BETA - 2));
+    const uintV k = convert_uintV(i);
+    floatV b0, b1;
+#if VW == 1
+    b0 = beta_nodes[k];
+    b1 = beta_nodes[k + 1];
+#else
+#define NODE_LANE(l) b0.s##l = beta_nodes[k.s##l]; b1.s##l = beta_nodes[k.s##l + 1];
+    LANES(NODE_LANE)
+#undef NODE_LANE
+#endif
+    return i + (q->beta - b0) / (b1 - b0);
+#elif BETA_SINE
     return axis_position(q->beta_axis, -1.0f, 1.0f, N_BETA);
 #else
     return axis_position(q->beta_axis, -MLVQ_HALF_PI_F, MLVQ_HALF_PI_F, N_BETA);
 #endif
+}
+
+/* BTFbase's cubic Hermite along beta (kernels/parametrization.py taps_hermite): the weights of
+ * samples i0 - 1 (at i_prev), i0 and i0 + 1 of the linear taps t. */
+typedef struct { uintV i_prev; floatV w_prev, w0, w1; } hermite_t;
+
+inline hermite_t taps_hermite(taps_t t, uint n)
+{
+    const floatV w = t.w, t2 = w * w, t3 = t2 * w;
+    const floatV h01 = -2.0f * t3 + 3.0f * t2, h00 = 1.0f - h01;
+    const floatV h11 = t3 - t2, h10 = h11 - t2 + w;
+    const intV first = convert_intV(t.i0 == 0), last = convert_intV(t.i0 == n - 2);
+    const floatV m1 = select(0.5f * h11, h11, last);
+    hermite_t r;
+    r.i_prev = max(t.i0, (uintV)(1u)) - 1u;
+    r.w_prev = select(-0.5f * h10, (floatV)(0.0f), first);
+    r.w0 = h00 - select((floatV)(0.0f), h10, first) - m1;
+    r.w1 = h01 + select(0.5f * h10, h10, first) + m1;
+    return r;
 }
 
 /* The texel under u on an axis of `size` texels, floor((u mod 1) * size), exactly. u - floor(u)
