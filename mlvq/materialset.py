@@ -266,7 +266,11 @@ class MaterialSet:
         if isinstance(path, (str, Path)):
             name = name or Path(path).name
             if btfbase.is_btfbase_folder(path):
-                return btfbase.read_folder(path)
+                mset = btfbase.read_folder(path)
+                if limits.max_bytes is not None and mset.nbytes > limits.max_bytes:
+                    raise ArchiveLimitError(name, f"holds {mset.nbytes} bytes of tables, over the "
+                                            f"limit of {limits.max_bytes} bytes", "max_bytes")
+                return mset
             if Path(path).is_dir():
                 raise MLVQFormatError(name, "is a folder, neither an .mlvq file nor a BTFbase "
                                       f"folder (it has no {btfbase.INFO})")

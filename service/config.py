@@ -11,6 +11,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from mlvq.btfbase import is_btfbase_folder
+
 MIB = 1 << 20
 _TRUE, _FALSE = ("1", "true", "yes", "on"), ("0", "false", "no", "off", "")
 
@@ -67,7 +69,8 @@ class ServiceConfig:
 
 # (field, help); the flag is --field-with-dashes, the variable MLVQ_FIELD.
 HELP: dict[str, str] = {
-    "materials": "a .mlvq file, or a folder whose .mlvq files are all loaded, at start (repeat "
+    "materials": "a .mlvq file, a BTFbase folder (imported), or a folder whose .mlvq files are "
+                 "all loaded, at start (repeat "
                  "for several); a file that cannot be served is reported and skipped (see "
                  "--strict); none: the packaged default",
     "host": "address to listen on (0.0.0.0 inside containers)",
@@ -137,12 +140,14 @@ def available_memory() -> int:
 
 
 def material_files(entries: list[str]) -> tuple[list[Path], list[str]]:
-    """The files `--material` names: a file as given, a folder as the .mlvq files in it
-    (sorted). Returns (files, one line per entry that names nothing to load)."""
+    """The files `--material` names: a file or a BTFbase folder as given, another folder as the
+    .mlvq files in it (sorted). Returns (files, one line per entry that names nothing to load)."""
     files, problems = [], []
     for entry in entries:
         path = Path(entry)
-        if path.is_dir():
+        if is_btfbase_folder(path):
+            files.append(path)
+        elif path.is_dir():
             found = sorted(p for p in path.glob("*.mlvq") if p.is_file())
             if not found:
                 problems.append(f"{entry}: a folder with no .mlvq files in it")

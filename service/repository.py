@@ -7,6 +7,7 @@ import logging
 import threading
 from pathlib import Path
 
+from mlvq.btfbase import is_btfbase_folder
 from mlvq.errors import MLVQFormatError
 from mlvq.materialset import ArchiveLimitError, ArchiveLimits, MaterialSet
 from mlvq.service.errors import BadRequest, NotFound, TooLarge
@@ -28,7 +29,7 @@ class ModelRepository:
         self._lock = threading.Lock()
 
     def load_file(self, path: Path, name: str | None = None) -> LoadedSet:
-        if not path.is_file():
+        if not (path.is_file() or is_btfbase_folder(path)):
             raise NotFound(f"material file {path.name!r} does not exist")
         return self._load(path, path.name, name or path.stem, path)
 
@@ -57,7 +58,7 @@ class ModelRepository:
             if path.is_file():
                 return self.load_file(path, name)
         lset = self.registry.find(name)
-        if lset is not None and Path(lset.source).is_file():
+        if lset is not None and (Path(lset.source).is_file() or is_btfbase_folder(lset.source)):
             return self.load_file(Path(lset.source), lset.name)
         where = "in the model repository" if self.folder else \
             "(no --model-repository is configured; upload the file as parameter \"file:...\")"
