@@ -155,7 +155,7 @@ def stability(kernel: OpenCLEvaluator, reference: ReferenceEvaluator, n: int,
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--material", type=Path, default=None,
-                   help="a .mlvq file (default: the embedded default material)")
+                   help="a .mlvq file or a BTFbase folder (default: the embedded default material)")
     p.add_argument("--rows", type=int, default=200_000,
                    help="rows per pattern and material of the first table (default 200000)")
     p.add_argument("--device", default=None, help="OpenCL device index or name substring")
@@ -166,7 +166,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def main(args: argparse.Namespace) -> int:
     path = args.material or default_material_path()
     if not path.exists():
-        raise FileNotFoundError(f"{path}: no such material file (pass --material FILE.mlvq)")
+        raise FileNotFoundError(f"{path}: no such material file (pass --material FILE.mlvq or "
+                                "a BTFbase folder)")
     result = run(path, args.rows, args.device)
     write_json(result, args.json)
     return 0

@@ -46,6 +46,7 @@ from typing import Any, Callable
 import numpy as np
 
 from mlvq.bench.kernel import BONN_GRID
+from mlvq.btfbase import is_btfbase_folder
 from mlvq.bench.report import Column, Table, write_json
 from mlvq.clients.render import build_coords, to_local, trace
 from mlvq.cli import add_command
@@ -324,7 +325,8 @@ class Remote:
 # -- materials ---------------------------------------------------------------------------------
 
 def load_material(spec: str, folder: Path) -> tuple[str, MaterialSet, Path, str]:
-    """(label, set, file the server loads, material name) for `default`, `12mib` or a .mlvq."""
+    """(label, set, file the server loads, material name) for `default`, `12mib`, a .mlvq or a
+    BTFbase folder (labelled by its name)."""
     if spec == "default":
         path = default_material_path()
     elif spec == BIG_MATERIAL:
@@ -337,9 +339,10 @@ def load_material(spec: str, folder: Path) -> tuple[str, MaterialSet, Path, str]
         path = Path(spec)
         if not path.exists():
             raise FileNotFoundError(f"--materials: {spec}: no such file (give default, "
-                                    f"{BIG_MATERIAL} or a .mlvq file)")
+                                    f"{BIG_MATERIAL}, a .mlvq file or a BTFbase folder)")
     mset = MaterialSet.read(path)
-    return spec, mset, path, next(iter(mset.materials))
+    label = path.name if is_btfbase_folder(path) else spec
+    return label, mset, path, next(iter(mset.materials))
 
 
 def machine_name() -> str:
@@ -634,7 +637,8 @@ def _list(kind: Callable[[str], Any]) -> Callable[[str], list]:
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--materials", type=_list(str), default=["default", BIG_MATERIAL],
                    help=f"comma-separated: default (the packaged material), {BIG_MATERIAL} (random "
-                        "codebooks of 12 MiB, 256^2 texels) or .mlvq files (first material of each)")
+                        "codebooks of 12 MiB, 256^2 texels), .mlvq files or BTFbase folders "
+                        "(first material of each)")
     p.add_argument("--resolutions", type=_list(_resolution), default=list(RESOLUTIONS),
                    help="comma-separated WIDTHxHEIGHT (default: the paper's three)")
     p.add_argument("--presets", type=_list(str), default=list(QUALITIES),

@@ -347,8 +347,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     where = parser.add_mutually_exclusive_group()
     where.add_argument("--url", action="append", help="mlvq server URL (repeat to spread over "
                        "several; env MLVQ_URL, comma-separated)")
-    where.add_argument("--local", metavar="FILE.mlvq", help="evaluate in this process "
-                       "(default: the packaged default material, when neither is given)")
+    where.add_argument("--local", metavar="FILE.mlvq", help="evaluate this .mlvq file or "
+                       "BTFbase folder in this process (default: the packaged default material, "
+                       "when neither is given)")
     parser.add_argument("--backend", choices=("opencl", "numpy"), default="opencl",
                         help="local evaluator (with --local)")
     parser.add_argument("--quality", choices=list(PRESETS), default="standard",
