@@ -3,6 +3,7 @@
 # started here on loopback.
 #
 #   bash examples/render_scene.sh [FILE.mlvq]      # default: the packaged default material
+#   bash examples/render_scene.sh proposte/        # a BTFbase folder: a real material, as published
 #
 # Writes $OUT (default /tmp/mlvq-render): default.exr/.png (local), scene.json, service.exr/.png.
 set -euo pipefail

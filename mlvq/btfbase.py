@@ -52,18 +52,24 @@ def _read_text(path: Path) -> str:
         raise MLVQFormatError(f"{path.name} line {line}", "is not ASCII text") from None
 
 
-def _tokens(value: str, kind: type, where: str) -> int | float:
+def _token(value: str, kind: type, where: str) -> int | float:
     try:
         if kind is int:
-            if not _INT.match(value):
+            if not _INT.match(value) or abs(int(value)) >= 1 << 62:
                 raise ValueError
             return int(value)
         x = float(value)
     except ValueError:
-        raise MLVQFormatError(where, f"{value!r} is not {'an integer' if kind is int else 'a number'}") from None
+        what = "an integer (below 2^62)" if kind is int else "a number"
+        raise MLVQFormatError(where, f"{_clip(value)!r} is not {what}") from None
     if not np.isfinite(x):
-        raise MLVQFormatError(where, f"{value!r} is not a finite number")
+        raise MLVQFormatError(where, f"{_clip(value)!r} is not a finite number")
     return x
+
+
+def _clip(value: str) -> str:
+    """A token as errors quote it: at most 24 characters."""
+    return value if len(value) <= 24 else value[:21] + "..."
 
 
 def read_table(path: Path, integer: bool) -> np.ndarray:
@@ -77,8 +83,8 @@ def read_table(path: Path, integer: bool) -> np.ndarray:
     head = lines[0].split() if lines else []
     if len(head) != 4:
         raise MLVQFormatError(f"{name} line 1", "header must be 'rows cols min max'")
-    nr, nc = (_tokens(t, int, f"{name} line 1") for t in head[:2])
-    lo, hi = (_tokens(t, int if integer else float, f"{name} line 1") for t in head[2:])
+    nr, nc = (_token(t, int, f"{name} line 1") for t in head[:2])
+    lo, hi = (_token(t, int if integer else float, f"{name} line 1") for t in head[2:])
     if nr < 1 or nc < 1:
         raise MLVQFormatError(f"{name} line 1", f"declares {nr} x {nc} values; a table has at "
                               "least one row and one column")
@@ -115,7 +121,7 @@ def _locate_fault(name: str, body: list[str], nc: int, kind: type) -> None:
         if len(words) != nc:
             raise MLVQFormatError(where, f"holds {len(words)} values, the header declares {nc}")
         for w in words:
-            _tokens(w, kind, where)
+            _token(w, kind, where)
     raise MLVQFormatError(name, "cannot be parsed")  # not reached: some line fails above
 
 
@@ -144,7 +150,7 @@ class _Lines:
 
     def ints(self, count: int, what: str) -> list[int]:
         words = self.next(count, what)
-        return [_tokens(w, int, self.where) for w in words]
+        return [_token(w, int, self.where) for w in words]
 
 
 def _check_index(name: str, table: np.ndarray, n: int, target: str, base: int = 0) -> None:
@@ -206,8 +212,8 @@ def _read_material(folder: Path, name: str) -> dict:
     words = lines.next(9, "the material line")
     if words[0] != name:
         raise MLVQFormatError(lines.where, f"names material {words[0]!r}, {INFO} lists {name!r}")
-    ro, co, nr, nc = (_tokens(w, int, lines.where) for w in words[4:8])
-    hdr = _tokens(words[8], float, lines.where)
+    ro, co, nr, nc = (_token(w, int, lines.where) for w in words[4:8])
+    hdr = _token(words[8], float, lines.where)
     slices = read_table(folder / f"{name}_PDF6Dslices.txt", integer=True)
     scale = read_table(folder / f"{name}_PDF6Dscale.txt", integer=False)
     if slices.shape != (nr, nc):
@@ -241,7 +247,7 @@ def _read_tile_map(folder: Path) -> np.ndarray | None:
         where = f"{path.name} line {lines.at + k + 1}"
         if len(parts) != 2:
             raise MLVQFormatError(where, f"expected 'x y', got {len(parts)} fields")
-        xy[k] = [_tokens(p, int, where) for p in parts]
+        xy[k] = [_token(p, int, where) for p in parts]
     xy = np.where(xy < 0, -xy - 1, xy)  # the original's cut marks, decoded as it does
     return xy.reshape(h, w, 2)
 
@@ -250,7 +256,7 @@ def _read_post_scale(folder: Path) -> float:
     path = folder / "scale.txt"
     if not path.exists():
         return 1.0
-    return float(_tokens(_Lines(path).next(1, "the post scale")[0], float, "scale.txt line 1"))
+    return float(_token(_Lines(path).next(1, "the post scale")[0], float, "scale.txt line 1"))
 
 
 def read_quantreport_bytes(folder: Path) -> int | None:

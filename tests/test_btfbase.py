@@ -204,6 +204,28 @@ def test_converted_file_decodes_bit_identically_to_the_folder(tmp_path):
         assert np.array_equal(a, b)
 
 
+def test_info_prints_btfbase_own_size_beside_the_file(tmp_path, capsys):
+    from mlvq.cli import main
+    folder = write_folder(tmp_path / "db")
+    (folder / "quantreport.txt").write_text(
+        "The size data compressed quantized = 12345  ratio = 99.000\n")
+    assert main(["info", str(folder)]) == 0
+    out = capsys.readouterr().out
+    assert "sine_nodes spacing, hermite luminance, srgb output" in out
+    assert "BTFbase's quantized database 12,345 bytes (its quantreport.txt); this as .mlvq" in out
+
+
+def test_eval_reads_a_folder(tmp_path):
+    from mlvq.cli import main
+    folder = write_folder(tmp_path / "db")
+    coords = coords_of(*random_rows(50, 8, 6), 8, 6).astype(np.float32)
+    np.save(tmp_path / "in.npy", coords)
+    assert main(["eval", str(folder), "--material", "mat", "--coords", str(tmp_path / "in.npy"),
+                 "--out", str(tmp_path / "out.npy"), "--backend", "numpy"]) == 0
+    want = ReferenceEvaluator(MaterialSet.read(folder)).evaluate("mat", coords)
+    assert np.allclose(np.load(tmp_path / "out.npy"), want, rtol=1e-6)
+
+
 def test_hermite_and_linear_beta_differ(tmp_path):
     """The Hermite luminance is what the decode uses: linear P1 rows miss the oracle."""
     from dataclasses import replace
@@ -259,6 +281,18 @@ def test_bad_value_names_its_line(tmp_path):
     lines[4] = "x" + lines[4][1:]
     path.write_text("\n".join(lines))
     assert _refused(folder).startswith("all_PDF3Dslices.txt line 5: 'x")
+
+
+@pytest.mark.parametrize("token, message", [
+    ("99999999999999999999", "'99999999999999999999' is not an integer (below 2^62)"),
+    ("1.5", "'1.5' is not an integer"), ("nan", "'nan' is not an integer")])
+def test_index_that_is_not_an_integer_names_its_line(tmp_path, token, message):
+    folder = write_folder(tmp_path / "db")
+    path = folder / "all_indexAB.txt"
+    lines = path.read_text().split("\n")
+    lines[2] = token + lines[2][1:]
+    path.write_text("\n".join(lines))
+    assert _refused(folder).startswith(f"all_indexAB.txt line 3: {message}")
 
 
 def test_header_disagreeing_with_its_rows(tmp_path):
