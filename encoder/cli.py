@@ -16,7 +16,8 @@ from mlvq.encoder.btf import BTF, product_sampling, ring_directions, save_npz
 from mlvq.encoder.compress import DEFAULT_GRID, DEFAULT_QUALITY, MANTISSA_BITS, RESAMPLE_MODES, \
     Settings, Thresholds, compress_btfs, default_color_model
 from mlvq.errors import InvalidInput
-from mlvq.materialset import COLOR_MODELS, MATERIAL_NAME, Grid, MaterialSet, valid_material_name
+from mlvq.kernels.colour import ENCODER_COLOR_MODELS
+from mlvq.materialset import MATERIAL_NAME, Grid, MaterialSet, valid_material_name
 
 log = logging.getLogger(__name__)
 
@@ -82,7 +83,7 @@ def add_encoder_options(c: argparse.ArgumentParser) -> None:
                         ("p1", "1 - SSIM for P1 (luminance beta rows)"),
                         ("chroma", "RMS chroma distance for I2, I1 and C")):
         c.add_argument(f"--eps-{level}", type=float, help=f"{what}; overrides --quality")
-    c.add_argument("--color-model", choices=COLOR_MODELS,
+    c.add_argument("--color-model", choices=ENCODER_COLOR_MODELS,
                    help="default: ycbcr for 8-bit sources, yuv if any source is HDR")
     c.add_argument("--grid", default=",".join(str(v) for v in (
         DEFAULT_GRID.n_phi, DEFAULT_GRID.n_theta, DEFAULT_GRID.n_alpha, DEFAULT_GRID.n_beta)),

@@ -78,8 +78,6 @@ BT_XYZ_TO_RGB = np.array([[3.2406, -1.5372, -0.4986], [-0.9689, 1.8758, 0.0415],
 
 def _btfbase_ycbcr(divisor: float):
     offset = np.array(BT_YCC_OFFSET) / divisor
-    m = np.array([[BT_YCC_Y, 0.0, BT_YCC_CR_R], [BT_YCC_Y, BT_YCC_CB_G, BT_YCC_CR_G],
-                  [BT_YCC_Y, BT_YCC_CB_B, 0.0]])
 
     def to_rgb(y, cb, cr):
         dt = np.result_type(y, cb, cr)
@@ -88,13 +86,10 @@ def _btfbase_ycbcr(divisor: float):
                          y * k(BT_YCC_Y) + cb * k(BT_YCC_CB_G) + cr * k(BT_YCC_CR_G) + k(offset[1]),
                          y * k(BT_YCC_Y) + cb * k(BT_YCC_CB_B) + k(offset[2])], axis=-1)
 
-    def from_rgb(rgb):
-        return (rgb - offset) @ np.linalg.inv(m).T
-
     constants = {"BT_YCC_Y": BT_YCC_Y, "BT_YCC_CR_R": BT_YCC_CR_R, "BT_YCC_CB_G": BT_YCC_CB_G,
                  "BT_YCC_CR_G": BT_YCC_CR_G, "BT_YCC_CB_B": BT_YCC_CB_B,
                  **{f"BT_YCC_OFFSET_{c}": offset[k] for k, c in enumerate("RGB")}}
-    return to_rgb, from_rgb, constants
+    return to_rgb, constants
 
 
 def _mantiuk_luminance(luma: np.ndarray) -> np.ndarray:
@@ -118,29 +113,19 @@ def _btfbase_logluv(divisor: float):
         rgb = np.maximum(xyz @ BT_XYZ_TO_RGB.T.astype(dt), k(0))
         return srgb_encode(rgb)
 
-    def from_rgb(rgb):
-        xyz = srgb_to_linear(rgb) @ np.linalg.inv(BT_XYZ_TO_RGB).T * divisor
-        x, y, z = xyz[..., 0], xyz[..., 1], xyz[..., 2]
-        luma = np.where(y < 5.6046, 17.554 * y, np.where(
-            y < 10469.0, 826.81 * np.power(np.maximum(y, 1e-30), 0.10013) - 884.17,
-            209.0 * np.log(np.maximum(y, 1e-30)) - 731.28))
-        den = x + 15 * y + 3 * z
-        safe = np.where(den > 1e-30, den, 1.0)
-        return np.stack([luma, np.where(den > 1e-30, 410 * 4 * x / safe, 410 * 4 * 0.9502 / 19.2172),
-                         np.where(den > 1e-30, 410 * 9 * y / safe, 410 * 9 / 19.2172)], axis=-1)
-
     constants = {"MANTIUK_L1": MANTIUK_L1, "MANTIUK_L2": MANTIUK_L2, "MANTIUK_A": MANTIUK_A,
                  "MANTIUK_B": MANTIUK_B, "MANTIUK_C": MANTIUK_C, "MANTIUK_D": MANTIUK_D,
                  "MANTIUK_E": MANTIUK_E, "MANTIUK_F": MANTIUK_F, "BT_XYZ_DIVISOR": divisor,
                  **{f"BT_XYZ_{row}{k}": BT_XYZ_TO_RGB[r, k]
                     for r, row in enumerate("RGB") for k in range(3)}}
-    return to_rgb, from_rgb, constants
+    return to_rgb, constants
 
 
 def _btfbase_model(name: str, summary: str, factory, kernel_function: str,
                    divisor: float) -> "ColourModel":
-    to_rgb, from_rgb, constants = factory(divisor)
-    return ColourModel(name, summary, to_rgb, from_rgb, kernel_function, constants)
+    """An import-only model (no from_rgb): the encoder writes ycbcr or yuv."""
+    to_rgb, constants = factory(divisor)
+    return ColourModel(name, summary, to_rgb, None, kernel_function, constants)
 
 
 @dataclass(frozen=True)
@@ -148,7 +133,7 @@ class ColourModel:
     name: str
     summary: str
     to_rgb: Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray]  # (Y, c1, c2) -> RGB
-    from_rgb: Callable[[np.ndarray], np.ndarray]                        # RGB -> (Y, c1, c2)
+    from_rgb: Callable[[np.ndarray], np.ndarray] | None  # RGB -> (Y, c1, c2); None: import only
     kernel_function: str             # its function in cl/colour.h
     kernel_constants: dict[str, float]  # build-time defines that function reads
 
@@ -174,6 +159,7 @@ COLOUR_MODELS: dict[str, ColourModel] = {m.name: m for m in (
                    _btfbase_logluv, "btfbase_logluv_to_rgb", BT_UNIT_DIVISOR),
 )}
 COLOR_MODELS = tuple(COLOUR_MODELS)  # the names the .mlvq header may give
+ENCODER_COLOR_MODELS = tuple(n for n, m in COLOUR_MODELS.items() if m.from_rgb is not None)
 
 
 def colour_model(name: str) -> ColourModel:
@@ -190,7 +176,11 @@ def to_rgb(model: str, y: np.ndarray, c1: np.ndarray, c2: np.ndarray) -> np.ndar
 
 def from_rgb(model: str, rgb: np.ndarray) -> np.ndarray:
     """Linear RGB [..., 3] -> (Y, c1, c2) [..., 3]: the encoder's side of `to_rgb`."""
-    return colour_model(model).from_rgb(np.asarray(rgb, np.float64))
+    m = colour_model(model)
+    if m.from_rgb is None:
+        raise ValueError(f"colour model {model!r} is read from BTFbase folders only; the encoder "
+                         f"writes {' or '.join(ENCODER_COLOR_MODELS)}")
+    return m.from_rgb(np.asarray(rgb, np.float64))
 
 
 # -- the sRGB transfer curve (IEC 61966-2-1) ---------------------------------------------------

@@ -240,6 +240,39 @@ def test_hermite_and_linear_beta_differ(tmp_path):
     assert rel_rmse(ReferenceEvaluator(linear).evaluate("mat", coords), want) > 1e-4
 
 
+def test_studio_swing_black_and_white():
+    """BT.601 studio swing: Y' 16 is black and 235 white on 0..255, chroma neutral at 128."""
+    from mlvq.kernels.colour import from_rgb, to_rgb
+    y = np.array([16.0, 235.0])
+    rgb = to_rgb("btfbase_ycbcr", y, np.full(2, 128.0), np.full(2, 128.0))
+    np.testing.assert_allclose(rgb, [[0, 0, 0], [255, 255, 255]], atol=0.01)
+    unit = to_rgb("btfbase_ycbcr_unit", y / 256, np.full(2, 0.5), np.full(2, 0.5))
+    np.testing.assert_allclose(unit, rgb / 256, atol=1e-4)
+    with pytest.raises(ValueError, match="read from BTFbase folders only"):
+        from_rgb("btfbase_ycbcr", rgb)
+
+
+@pytest.mark.parametrize("options", [{}, {"hdr": 3.5}, {"code_btf": True, "hdr": 2.0},
+                                     {"cos_beta": False, "code_btf": True}],
+                         ids=["ldr", "hdr", "codebtf-hdr", "codebtf-uniform"])
+def test_kernel_matches_reference_on_every_preset_and_layout(tmp_path, options, device):
+    """The contract's new parts (sine_nodes, Hermite, the BTFbase models, the sRGB output, the
+    azimuth sign) hold between the backends on hard inputs too, angles and vectors."""
+    from conftest import assert_matches_reference
+    from mlvq.kernels.opencl import OpenCLEvaluator
+    from mlvq.kernels.presets import PRESETS
+    from mlvq.testing import hard_coords, random_coords, to_vectors
+    mset = MaterialSet.read(write_folder(tmp_path / "db", **options))
+    kernel, reference = OpenCLEvaluator(mset, device), ReferenceEvaluator(mset)
+    batches = {"random": random_coords(2000, seed=4), **hard_coords(mset.grid, 6, 8, n=100)}
+    for label, coords in batches.items():
+        for preset in PRESETS:
+            for layout, rows in (("angles", coords), ("vectors", to_vectors(coords))):
+                assert_matches_reference(kernel.evaluate("mat", rows, preset, layout),
+                                         reference.evaluate("mat", rows, preset, layout),
+                                         f"{label} {preset} {layout}")
+
+
 # -- malformed folders ------------------------------------------------------------------------
 
 def _edit_line(path: Path, line: int, new: str) -> None:
