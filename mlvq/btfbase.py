@@ -181,7 +181,8 @@ def _read_info(folder: Path) -> dict:
     where = lines.where
     lines.ints(10, "the search starting points")
     lines.ints(10, "the table sizes")
-    lines.next(12, "the search settings")
+    for word in lines.next(12, "the search settings"):
+        _token(word, float, lines.where)
     if view34:
         raise MLVQFormatError(INFO, "uses the 34D view representation (PDF34D), which mlvq does "
                               "not import")
