@@ -1,8 +1,9 @@
 """BTFbase folders (Havran, Filip, Myszkowski 2010): the text tables of the original MLVQ
 encoder, read strictly into a `MaterialSet` (docs/specification.md section 6).
 
-A folder holds `all_materialInfo.txt`, the shared codebooks `all_*.txt` and, per material,
-`NAME_materialInfo.txt` and `NAME_PDF6D*.txt`; optionally `tile_map.txt` and `scale.txt`. Every
+A folder holds `all_materialInfo.txt`, the shared codebooks `all_*.txt` (or, without a shared
+database, each material's own `NAME_*.txt`) and, per material, `NAME_materialInfo.txt` and
+`NAME_PDF6D*.txt`; optionally `tile_map.txt` and `scale.txt`. Every
 table is parsed in full and checked (its header against its rows, every index against the table
 it points into) before a set is returned: an error is one `MLVQFormatError` naming the file and
 the line. Tables are parsed whole by NumPy; only a table that fails is scanned line by line to
@@ -29,6 +30,10 @@ _STEMS = {"p1": "PDF1Dslice", "c": "colors", "i1": "indexAB", "p2_index": "PDF2D
           "p4_scale": "PDF4Dscale"}
 _FLOAT_TABLES = ("p1", "c", "p2_scale", "p3_scale", "p4_scale")
 # the grid count each table's columns follow ("2": the two chroma, or luminance and colour, columns)
+# each index table (a column of it, or all) and the table its values are rows of
+_POINTS_INTO = (("i1", None, "c"), ("p2_index", None, "p1"), ("i2", None, "i1"),
+                ("m", 0, "p2_index"), ("m", 1, "i2"), ("p3_index", None, "m"),
+                ("p4_index", None, "p3_index"))
 _COLUMNS = {"p1": "n_beta", "c": "2", "i1": "n_beta", "p2_index": "n_alpha", "p2_scale": "n_alpha",
             "i2": "n_alpha", "m": "2", "p3_index": "n_theta", "p3_scale": "n_theta",
             "p4_index": "n_phi", "p4_scale": "n_phi"}
@@ -153,12 +158,13 @@ class _Lines:
         return [_token(w, int, self.where) for w in words]
 
 
-def _check_index(name: str, table: np.ndarray, n: int, target: str, base: int = 0) -> None:
+def _check_index(name: str, table: np.ndarray, n: int, target: str, base: int = 0,
+                 first_column: int = 0) -> None:
     bad = (table < base) | (table >= n + base)
     if bad.any():
         r, c = (int(i) for i in np.argwhere(bad)[0])
         raise MLVQFormatError(f"{name} line {r + 2}", f"index {int(table[r, c])} in column "
-                              f"{c + 1} is out of range for {target} ({n} rows)"
+                              f"{first_column + c + 1} is out of range for {target} ({n} rows)"
                               + (" (0 marks a texel never compressed)" if base == 1 and
                                  table[r, c] == 0 else ""))
 
@@ -186,9 +192,6 @@ def _read_info(folder: Path) -> dict:
     if view34:
         raise MLVQFormatError(INFO, "uses the 34D view representation (PDF34D), which mlvq does "
                               "not import")
-    if not shared:
-        raise MLVQFormatError(INFO, "keeps a separate database per material; mlvq imports the "
-                              "shared database (flag 1) only")
     cos_beta, n_beta, n_alpha, n_theta, n_phi = param[0], param[1], param[3], param[5], param[7]
     for what, n in (("beta", n_beta), ("alpha", n_alpha)):
         if n < 3 or n % 2 == 0:
@@ -204,6 +207,7 @@ def _read_info(folder: Path) -> dict:
         raise MLVQFormatError(INFO, "lists no materials")
     return {"cos_beta": bool(cos_beta), "n_beta": n_beta, "n_alpha": n_alpha,
             "n_theta": n_theta, "n_phi": n_phi, "code_btf": bool(param[11]), "names": names,
+            "shared": bool(shared),
             "compact_pdf2": bool(compact)}
 
 
@@ -269,48 +273,70 @@ def read_quantreport_bytes(folder: Path) -> int | None:
     return int(m.group(1)) if m else None
 
 
+def _read_database(folder: Path, prefix: str, info: dict) -> dict[str, np.ndarray]:
+    """The eleven tables PREFIX_<stem>.txt, each checked against the grid and every index
+    against the table it points into."""
+    file = lambda key: f"{prefix}_{_STEMS[key]}.txt"  # noqa: E731
+    tables = {key: read_table(folder / file(key), integer=key not in _FLOAT_TABLES)
+              for key in _STEMS}
+    for key, axis in _COLUMNS.items():
+        _check_shape(file(key), tables[key], 2 if axis == "2" else info[axis], axis)
+    for idx, scale in (("p2_index", "p2_scale"), ("p3_index", "p3_scale"), ("p4_index", "p4_scale")):
+        if tables[idx].shape != tables[scale].shape:
+            raise MLVQFormatError(f"{file(scale)} line 1", f"holds {tables[scale].shape[0]} rows, "
+                                  f"{file(idx)} {tables[idx].shape[0]}")
+    for key, column, target in _POINTS_INTO:
+        table = tables[key] if column is None else tables[key][:, column:column + 1]
+        _check_index(file(key), table, tables[target].shape[0], file(target),
+                     first_column=column or 0)
+    return tables
+
+
+def _merge(databases: list[dict[str, np.ndarray]]) -> tuple[dict[str, np.ndarray], list[int]]:
+    """Separate databases as one: tables stacked, each index moved by the rows of its target
+    table that come before it; and the P4 row where each database's rows start."""
+    starts = {key: np.cumsum([0] + [d[key].shape[0] for d in databases])[:-1] for key in _STEMS}
+    tables = [{key: table.copy() for key, table in d.items()} for d in databases]
+    for key, column, target in _POINTS_INTO:
+        for k, d in enumerate(tables):
+            view = d[key] if column is None else d[key][:, column]
+            view += starts[target][k]
+    merged = {key: np.concatenate([d[key] for d in tables]) for key in _STEMS}
+    return merged, [int(x) for x in starts["p4_index"]]
+
+
 def read_folder(folder: str | Path):
-    """The whole folder as a validated `MaterialSet` (every material of its shared database)."""
+    """The whole folder as a validated `MaterialSet`: every material, of its shared database or
+    (shared-database flag 0) of the per-material databases stacked into one."""
     from mlvq.materialset import Grid, Material, MaterialSet, valid_material_name
 
     folder = Path(folder)
     info = _read_info(folder)
-    tables = {key: read_table(folder / f"all_{stem}.txt", integer=key not in _FLOAT_TABLES)
-              for key, stem in _STEMS.items()}
     n_beta, n_alpha, n_theta, n_phi = (info[k] for k in ("n_beta", "n_alpha", "n_theta", "n_phi"))
-    width = {"n_beta": n_beta, "n_alpha": n_alpha, "n_theta": n_theta, "n_phi": n_phi, "2": 2}
-    for key, axis in _COLUMNS.items():
-        _check_shape(f"all_{_STEMS[key]}.txt", tables[key], width[axis], axis)
-    for idx, scale in (("p2_index", "p2_scale"), ("p3_index", "p3_scale"), ("p4_index", "p4_scale")):
-        if tables[idx].shape != tables[scale].shape:
-            raise MLVQFormatError(f"all_{_STEMS[scale]}.txt line 1", f"holds {tables[scale].shape[0]} "
-                                  f"rows, all_{_STEMS[idx]}.txt {tables[idx].shape[0]}")
-    for name, key, target, target_key in (
-            ("indexAB", "i1", "all_colors.txt", "c"), ("PDF2Dslices", "p2_index", "all_PDF1Dslice.txt", "p1"),
-            ("PDF2Dcolours", "i2", "all_indexAB.txt", "i1"),
-            ("PDF3Dslices", "p3_index", "all_PDF2Dindices.txt", "m"),
-            ("PDF4Dslices", "p4_index", "all_PDF3Dslices.txt", "p3_index")):
-        _check_index(f"all_{name}.txt", tables[key], tables[target_key].shape[0], target)
-    _check_index("all_PDF2Dindices.txt", tables["m"][:, :1], tables["p2_index"].shape[0],
-                 "all_PDF2Dslices.txt")
-    _check_index("all_PDF2Dindices.txt", tables["m"][:, 1:], tables["i2"].shape[0],
-                 "all_PDF2Dcolours.txt (column 2)")
+    for name in info["names"]:
+        if not valid_material_name(name):
+            raise MLVQFormatError(INFO, f"material name {name!r} must match [A-Za-z0-9._-]{{1,64}}")
+    if len(set(info["names"])) != len(info["names"]):
+        raise MLVQFormatError(INFO, "lists a material twice")
+    if info["shared"]:
+        tables, p4_start = _read_database(folder, "all", info), [0] * len(info["names"])
+        p4_file = "all_PDF4Dslices.txt"
+    else:
+        tables, p4_start = _merge([_read_database(folder, n, info) for n in info["names"]])
+        p4_file = "its own PDF4Dslices table"
     tile_map = _read_tile_map(folder)
     post_scale = _read_post_scale(folder)
 
     materials = {}
     hdr_flags = set()
-    for name in info["names"]:
-        if not valid_material_name(name):
-            raise MLVQFormatError(INFO, f"material name {name!r} must match [A-Za-z0-9._-]{{1,64}}")
-        if name in materials:
-            raise MLVQFormatError(INFO, f"lists material {name!r} twice")
+    for k, name in enumerate(info["names"]):
         mat = _read_material(folder, name)
-        _check_index(f"{name}_PDF6Dslices.txt", mat["slices"], tables["p4_index"].shape[0],
-                     "all_PDF4Dslices.txt", base=1)
+        rows = tables["p4_index"].shape[0] if info["shared"] else \
+            (p4_start + [tables["p4_index"].shape[0]])[k + 1] - p4_start[k]
+        _check_index(f"{name}_PDF6Dslices.txt", mat["slices"], rows, p4_file, base=1)
         hdr_flags.add(mat["hdr"])
         # texel (row r, column c) of the original is its table's ((r - ro) mod rows, (c - co) mod cols)
-        index = np.roll(mat["slices"] - 1, mat["offset"], axis=(0, 1))
+        index = np.roll(mat["slices"] - 1 + p4_start[k], mat["offset"], axis=(0, 1))
         scale = np.roll(mat["scale"], mat["offset"], axis=(0, 1))
         if tile_map is not None:
             cols = tile_map[..., 0] % index.shape[1]

@@ -48,16 +48,17 @@ class Btfbase:
         t = lambda n, dt=np.float64: _table(folder / n, dt)  # noqa: E731
         self.p6_slices = t(f"{name}_PDF6Dslices.txt", np.int64)
         self.p6_scale = t(f"{name}_PDF6Dscale.txt")
-        self.p4_slices, self.p4_scale = t("all_PDF4Dslices.txt", np.int64), t("all_PDF4Dscale.txt")
-        self.p3_slices = t("all_PDF3Dslices.txt", np.int64)
-        self.p3_scale = np.maximum(t("all_PDF3Dscale.txt"), 1e-6)         # floor at load
-        self.p2_indices = t("all_PDF2Dindices.txt", np.int64)
-        self.p2_slices = t("all_PDF2Dslices.txt", np.int64)
-        self.p2_scale = np.maximum(t("all_PDF2Dscale.txt"), 1e-12)        # floor at load
-        self.p2_colours = t("all_PDF2Dcolours.txt", np.int64)
-        self.p1 = t("all_PDF1Dslice.txt")
-        self.iab = t("all_indexAB.txt", np.int64)
-        self.colors = t("all_colors.txt")
+        db = "all" if int(lines[3]) else name  # one shared database, or one per material
+        self.p4_slices, self.p4_scale = t(f"{db}_PDF4Dslices.txt", np.int64), t(f"{db}_PDF4Dscale.txt")
+        self.p3_slices = t(f"{db}_PDF3Dslices.txt", np.int64)
+        self.p3_scale = np.maximum(t(f"{db}_PDF3Dscale.txt"), 1e-6)         # floor at load
+        self.p2_indices = t(f"{db}_PDF2Dindices.txt", np.int64)
+        self.p2_slices = t(f"{db}_PDF2Dslices.txt", np.int64)
+        self.p2_scale = np.maximum(t(f"{db}_PDF2Dscale.txt"), 1e-12)        # floor at load
+        self.p2_colours = t(f"{db}_PDF2Dcolours.txt", np.int64)
+        self.p1 = t(f"{db}_PDF1Dslice.txt")
+        self.iab = t(f"{db}_indexAB.txt", np.int64)
+        self.colors = t(f"{db}_colors.txt")
         beta = np.array([np.degrees(np.arcsin(-1 + 2 * i / (self.n_beta - 1)))
                          for i in range(self.n_beta)])
         beta[0], beta[(self.n_beta - 1) // 2], beta[-1] = -90, 0, 90

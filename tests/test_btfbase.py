@@ -61,23 +61,8 @@ def write_folder(folder: Path, *, seed: int = 0, cos_beta: bool = True, n_beta: 
     n1, nc, ni1, n2l, n2c, nm, n3, n4 = 9, 5, 6, 8, 4, 10, 7, 5
     hdr_model = not (abs(hdr - 1) < 1e-6 or abs(hdr) < 1e-6)
     unit = 256.0 if code_btf else 1.0
-    tables = {
-        "PDF1Dslice": rng.uniform(0.01, 0.3, (n1, n_beta)),
-        "colors": (rng.uniform(60, 400, (nc, 2)) if hdr_model else rng.uniform(100, 156, (nc, 2))) / unit,
-        "indexAB": rng.integers(0, nc, (ni1, n_beta)),
-        "PDF2Dslices": rng.integers(0, n1, (n2l, n_alpha)),
-        "PDF2Dscale": (rng.uniform(100, 6000, (n2l, n_alpha)) if hdr_model
-                       else rng.uniform(200, 900, (n2l, n_alpha))) / unit,
-        "PDF2Dcolours": rng.integers(0, ni1, (n2c, n_alpha)),
-        "PDF2Dindices": np.stack([rng.integers(0, n2l, nm), rng.integers(0, n2c, nm)], axis=1),
-        "PDF3Dslices": rng.integers(0, nm, (n3, n_theta)),
-        "PDF3Dscale": rng.uniform(0.8, 1.2, (n3, n_theta)),
-        "PDF4Dslices": rng.integers(0, n3, (n4, n_phi)),
-        "PDF4Dscale": rng.uniform(0.9, 1.1, (n4, n_phi)),
-    }
-    tables["PDF3Dscale"][0, 0] = 0.0  # below the load floor
-    for stem, table in tables.items():
-        _write_table(folder / f"all_{stem}.txt", table)
+    for prefix in ["all"] if shared else [m[0] for m in materials]:
+        _write_database(folder, prefix, rng, hdr_model, unit, n_beta, n_alpha, n_theta, n_phi)
     lines = ["./btfbase/test/", str(len(materials)), str(len(materials)), str(shared), str(view34),
              "0", "2", "81", "81", "32",
              f"{int(cos_beta)} {n_beta} 0 {n_alpha} 0 {n_theta} 0 {n_phi} 0 0 0 {int(code_btf)}",
@@ -97,6 +82,28 @@ def write_folder(folder: Path, *, seed: int = 0, cos_beta: bool = True, n_beta: 
         (folder / "tile_map.txt").write_text(f"{w} {h}\n" + "".join(
             f"{x} {y}\n" for x, y in tile_map.reshape(-1, 2)))
     return folder
+
+
+def _write_database(folder: Path, prefix: str, rng, hdr_model: bool, unit: float, n_beta: int,
+                    n_alpha: int, n_theta: int, n_phi: int) -> None:
+    n1, nc, ni1, n2l, n2c, nm, n3, n4 = 9, 5, 6, 8, 4, 10, 7, 5
+    tables = {
+        "PDF1Dslice": rng.uniform(0.01, 0.3, (n1, n_beta)),
+        "colors": (rng.uniform(60, 400, (nc, 2)) if hdr_model else rng.uniform(100, 156, (nc, 2))) / unit,
+        "indexAB": rng.integers(0, nc, (ni1, n_beta)),
+        "PDF2Dslices": rng.integers(0, n1, (n2l, n_alpha)),
+        "PDF2Dscale": (rng.uniform(100, 6000, (n2l, n_alpha)) if hdr_model
+                       else rng.uniform(200, 900, (n2l, n_alpha))) / unit,
+        "PDF2Dcolours": rng.integers(0, ni1, (n2c, n_alpha)),
+        "PDF2Dindices": np.stack([rng.integers(0, n2l, nm), rng.integers(0, n2c, nm)], axis=1),
+        "PDF3Dslices": rng.integers(0, nm, (n3, n_theta)),
+        "PDF3Dscale": rng.uniform(0.8, 1.2, (n3, n_theta)),
+        "PDF4Dslices": rng.integers(0, n3, (n4, n_phi)),
+        "PDF4Dscale": rng.uniform(0.9, 1.1, (n4, n_phi)),
+    }
+    tables["PDF3Dscale"][0, 0] = 0.0  # below the load floor
+    for stem, table in tables.items():
+        _write_table(folder / f"{prefix}_{stem}.txt", table)
 
 
 # -- the decode against the oracle -------------------------------------------------------------
@@ -166,7 +173,9 @@ def test_real_folder_kernel_decodes_as_get_btf_rad(real_folders, name, evaluator
 @pytest.mark.parametrize("options", [
     {}, {"cos_beta": False}, {"hdr": 3.5}, {"materials": (("a", 2, 3, 8, 6), ("b", 1, 0, 5, 7))},
     {"code_btf": True, "post_scale": 1.5}, {"code_btf": True, "hdr": 2.0},
-], ids=["ldr", "uniform-beta", "hdr", "offsets-two-sizes", "codebtf", "codebtf-hdr"])
+    {"shared": 0, "materials": (("a", 0, 1, 6, 6), ("b", 2, 0, 4, 9), ("c", 0, 0, 3, 3))},
+], ids=["ldr", "uniform-beta", "hdr", "offsets-two-sizes", "codebtf", "codebtf-hdr",
+        "separate-databases"])
 def test_written_folder_decodes_as_get_btf_rad(tmp_path, options, evaluators):
     folder = write_folder(tmp_path / "db", **options)
     for k in range(len(options.get("materials", [0]))):
@@ -340,30 +349,28 @@ def test_header_disagreeing_with_its_rows(tmp_path):
     assert "header gives min/max" in _refused(folder)
 
 
+def _set_value(path: Path, line: int, column: int, value: int) -> None:
+    """One value of an integer table set, its header's min and max kept true to the rows."""
+    lines = path.read_text().split("\n")
+    values = lines[line - 1].split()
+    values[column - 1] = str(value)
+    lines[line - 1] = " ".join(values)
+    data = [int(v) for ln in lines[1:] for v in ln.split()]
+    nr, nc = lines[0].split()[:2]
+    lines[0] = f"{nr} {nc} {min(data)} {max(data)}"
+    path.write_text("\n".join(lines))
+
+
 def test_index_out_of_range_names_file_line_and_target(tmp_path):
     folder = write_folder(tmp_path / "db")
-    path = folder / "all_PDF3Dslices.txt"
-    lines = path.read_text().split("\n")
-    values = lines[3].split()
-    values[1] = "10"  # NM = 10 rows of all_PDF2Dindices.txt
-    lines[3] = " ".join(values)
-    nr, nc, lo, _ = lines[0].split()
-    lines[0] = f"{nr} {nc} {lo} 10"
-    path.write_text("\n".join(lines))
+    _set_value(folder / "all_PDF3Dslices.txt", 4, 2, 10)  # NM = 10 rows of all_PDF2Dindices.txt
     assert _refused(folder) == ("all_PDF3Dslices.txt line 4: index 10 in column 2 is out of range "
                                 "for all_PDF2Dindices.txt (10 rows)")
 
 
 def test_texel_never_compressed_is_refused(tmp_path):
     folder = write_folder(tmp_path / "db")
-    path = folder / "mat_PDF6Dslices.txt"
-    lines = path.read_text().split("\n")
-    values = lines[2].split()
-    values[0] = "0"
-    lines[2] = " ".join(values)
-    nr, nc, _, hi = lines[0].split()
-    lines[0] = f"{nr} {nc} 0 {hi}"
-    path.write_text("\n".join(lines))
+    _set_value(folder / "mat_PDF6Dslices.txt", 3, 1, 0)
     assert _refused(folder).startswith("mat_PDF6Dslices.txt line 3: index 0 in column 1 is out "
                                        "of range")
     assert "never compressed" in _refused(folder)
@@ -373,10 +380,16 @@ def test_texel_never_compressed_is_refused(tmp_path):
     ({"n_beta": 6}, "all_materialInfo.txt line 11: the beta count 6 must be odd"),
     ({"n_alpha": 4}, "all_materialInfo.txt line 11: the alpha count 4 must be odd"),
     ({"view34": 1}, "all_materialInfo.txt: uses the 34D view representation"),
-    ({"shared": 0}, "all_materialInfo.txt: keeps a separate database per material"),
 ])
 def test_unsupported_folders_are_refused(tmp_path, options, message):
     assert _refused(write_folder(tmp_path / "db", **options)).startswith(message)
+
+
+def test_separate_database_index_names_its_own_table(tmp_path):
+    folder = write_folder(tmp_path / "db", shared=0, materials=(("a", 0, 0, 4, 4), ("b", 0, 0, 4, 4)))
+    _set_value(folder / "b_PDF2Dindices.txt", 6, 2, 4)  # b_PDF2Dcolours.txt has 4 rows
+    assert _refused(folder) == ("b_PDF2Dindices.txt line 6: index 4 in column 2 is out of range "
+                                "for b_PDF2Dcolours.txt (4 rows)")
 
 
 def test_mixed_hdr_and_ldr_is_refused(tmp_path):
