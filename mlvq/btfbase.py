@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import re
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 
@@ -305,9 +306,10 @@ def _merge(databases: list[dict[str, np.ndarray]]) -> tuple[dict[str, np.ndarray
     return merged, [int(x) for x in starts["p4_index"]]
 
 
-def read_folder(folder: str | Path):
+def read_folder(folder: str | Path, progress: Callable[[str], None] | None = None):
     """The whole folder as a validated `MaterialSet`: every material, of its shared database or
-    (shared-database flag 0) of the per-material databases stacked into one."""
+    (shared-database flag 0) of the per-material databases stacked into one. `progress`, if
+    given, is told each stage as it starts."""
     from mlvq.materialset import Grid, Material, MaterialSet, valid_material_name
 
     folder = Path(folder)
@@ -318,6 +320,8 @@ def read_folder(folder: str | Path):
             raise MLVQFormatError(INFO, f"material name {name!r} must match [A-Za-z0-9._-]{{1,64}}")
     if len(set(info["names"])) != len(info["names"]):
         raise MLVQFormatError(INFO, "lists a material twice")
+    report = progress or (lambda stage: None)
+    report(f"codebooks of {len(info['names'])} material(s)")
     if info["shared"]:
         tables, p4_start = _read_database(folder, "all", info), [0] * len(info["names"])
         p4_file = "all_PDF4Dslices.txt"
@@ -330,6 +334,7 @@ def read_folder(folder: str | Path):
     materials = {}
     hdr_flags = set()
     for k, name in enumerate(info["names"]):
+        report(f"material {name} ({k + 1} of {len(info['names'])})")
         mat = _read_material(folder, name)
         rows = tables["p4_index"].shape[0] if info["shared"] else \
             (p4_start + [tables["p4_index"].shape[0]])[k + 1] - p4_start[k]

@@ -26,11 +26,16 @@ def cmd_convert(args: argparse.Namespace) -> int:
     if not btfbase.is_btfbase_folder(folder):
         raise MLVQFormatError(folder.name, f"is not a BTFbase folder (no {btfbase.INFO})")
     start = time.perf_counter()
-    mset = btfbase.read_folder(folder)
+    mset = btfbase.read_folder(folder, progress=lambda stage: print(
+        f"convert: {time.perf_counter() - start:6.2f} s  reading {stage}", file=sys.stderr))
     out = Path(args.out)
     tmp = out.with_name(out.name + ".part")  # a failed write leaves no half-written OUT
-    mset.write(tmp)
-    tmp.replace(out)
+    print(f"convert: {time.perf_counter() - start:6.2f} s  writing {out.name}", file=sys.stderr)
+    try:
+        mset.write(tmp)
+        tmp.replace(out)
+    finally:
+        tmp.unlink(missing_ok=True)
     names = ", ".join(f"{m.name} ({m.width} x {m.height})" for m in mset.materials.values())
     print(f"{out}: {names}; {out.stat().st_size:,d} bytes "
           f"(BTFbase's quantized size {_size(mset)}); {time.perf_counter() - start:.2f} s",
