@@ -1,12 +1,11 @@
 """BTFbase folders (Havran, Filip, Myszkowski 2010): the text tables of the original MLVQ
-encoder, read strictly into a `MaterialSet` (docs/specification.md section 6).
+encoder, read strictly into a `MaterialSet` (docs/specification.md section 5).
 
 A folder holds `all_materialInfo.txt`, the shared codebooks `all_*.txt` (or, without a shared
 database, each material's own `NAME_*.txt`) and, per material, `NAME_materialInfo.txt` and
-`NAME_PDF6D*.txt`; optionally `tile_map.txt` and `scale.txt`. Every
-table is parsed in full and checked (its header against its rows, every index against the table
-it points into) before a set is returned: an error is one `MLVQFormatError` naming the file and
-the line. Tables are parsed whole by NumPy; only a table that fails is scanned line by line to
+`NAME_PDF6D*.txt`; optionally `tile_map.txt` and `scale.txt`. Every table is parsed in full and
+checked (its header against its rows, every index against the table it points into) before a
+set is returned: an error is one `MLVQFormatError` naming the file and the line. Tables are parsed whole by NumPy; only a table that fails is scanned line by line to
 name the line.
 """
 
@@ -30,11 +29,11 @@ _STEMS = {"p1": "PDF1Dslice", "c": "colors", "i1": "indexAB", "p2_index": "PDF2D
           "p3_index": "PDF3Dslices", "p3_scale": "PDF3Dscale", "p4_index": "PDF4Dslices",
           "p4_scale": "PDF4Dscale"}
 _FLOAT_TABLES = ("p1", "c", "p2_scale", "p3_scale", "p4_scale")
-# the grid count each table's columns follow ("2": the two chroma, or luminance and colour, columns)
 # each index table (a column of it, or all) and the table its values are rows of
 _POINTS_INTO = (("i1", None, "c"), ("p2_index", None, "p1"), ("i2", None, "i1"),
                 ("m", 0, "p2_index"), ("m", 1, "i2"), ("p3_index", None, "m"),
                 ("p4_index", None, "p3_index"))
+# the grid count each table's columns follow ("2": the two chroma, or luminance and colour, columns)
 _COLUMNS = {"p1": "n_beta", "c": "2", "i1": "n_beta", "p2_index": "n_alpha", "p2_scale": "n_alpha",
             "i2": "n_alpha", "m": "2", "p3_index": "n_theta", "p3_scale": "n_theta",
             "p4_index": "n_phi", "p4_scale": "n_phi"}
@@ -136,7 +135,7 @@ class _Lines:
 
     def __init__(self, path: Path):
         self.name = path.name
-        self.lines = [ln for ln in _read_text(path).split("\n")]
+        self.lines = _read_text(path).split("\n")
         self.at = 0
 
     def next(self, count: int, what: str) -> list[str]:
@@ -179,7 +178,9 @@ def _check_shape(name: str, table: np.ndarray, cols: int, axis: str) -> None:
 def _read_info(folder: Path) -> dict:
     lines = _Lines(folder / INFO)
     lines.next(1, "the database path")
-    load, most, shared, view34, compact = (lines.ints(1, what)[0] for what in (
+    # the compact PDF2 flag is read and, as by the original, ignored (it always decodes separate
+    # luminance and colour 2D functions)
+    load, most, shared, view34, _ = (lines.ints(1, what)[0] for what in (
         "the number of materials to load", "the number of materials", "the shared-database flag",
         "the 34D view flag", "the compact PDF2 flag"))
     for what in ("ncolour", "nview", "nillu", "tileSize"):
@@ -208,8 +209,7 @@ def _read_info(folder: Path) -> dict:
         raise MLVQFormatError(INFO, "lists no materials")
     return {"cos_beta": bool(cos_beta), "n_beta": n_beta, "n_alpha": n_alpha,
             "n_theta": n_theta, "n_phi": n_phi, "code_btf": bool(param[11]), "names": names,
-            "shared": bool(shared),
-            "compact_pdf2": bool(compact)}
+            "shared": bool(shared)}
 
 
 def _read_material(folder: Path, name: str) -> dict:
@@ -324,10 +324,10 @@ def read_folder(folder: str | Path, progress: Callable[[str], None] | None = Non
     report(f"codebooks of {len(info['names'])} material(s)")
     if info["shared"]:
         tables, p4_start = _read_database(folder, "all", info), [0] * len(info["names"])
-        p4_file = "all_PDF4Dslices.txt"
     else:
         tables, p4_start = _merge([_read_database(folder, n, info) for n in info["names"]])
-        p4_file = "its own PDF4Dslices table"
+    p4_end = p4_start[1:] + [tables["p4_index"].shape[0]] if not info["shared"] \
+        else [tables["p4_index"].shape[0]] * len(info["names"])
     tile_map = _read_tile_map(folder)
     post_scale = _read_post_scale(folder)
 
@@ -336,17 +336,16 @@ def read_folder(folder: str | Path, progress: Callable[[str], None] | None = Non
     for k, name in enumerate(info["names"]):
         report(f"material {name} ({k + 1} of {len(info['names'])})")
         mat = _read_material(folder, name)
-        rows = tables["p4_index"].shape[0] if info["shared"] else \
-            (p4_start + [tables["p4_index"].shape[0]])[k + 1] - p4_start[k]
-        _check_index(f"{name}_PDF6Dslices.txt", mat["slices"], rows, p4_file, base=1)
+        _check_index(f"{name}_PDF6Dslices.txt", mat["slices"], p4_end[k] - p4_start[k],
+                     f"{'all' if info['shared'] else name}_PDF4Dslices.txt", base=1)
         hdr_flags.add(mat["hdr"])
         # texel (row r, column c) of the original is its table's ((r - ro) mod rows, (c - co) mod cols)
         index = np.roll(mat["slices"] - 1 + p4_start[k], mat["offset"], axis=(0, 1))
         scale = np.roll(mat["scale"], mat["offset"], axis=(0, 1))
         if tile_map is not None:
-            cols = tile_map[..., 0] % index.shape[1]
-            rows = tile_map[..., 1] % index.shape[0]
-            index, scale = index[rows, cols], scale[rows, cols]
+            map_cols = tile_map[..., 0] % index.shape[1]
+            map_rows = tile_map[..., 1] % index.shape[0]
+            index, scale = index[map_rows, map_cols], scale[map_rows, map_cols]
         if info["code_btf"]:
             rgb_scale = 256.0 * post_scale / 255.0
         else:
