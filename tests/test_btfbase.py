@@ -235,6 +235,22 @@ def test_eval_reads_a_folder(tmp_path):
     assert np.allclose(np.load(tmp_path / "out.npy"), want, rtol=1e-6)
 
 
+def test_bench_scene_takes_a_folder_by_its_name(tmp_path):
+    from mlvq.bench.scene import load_material
+    folder = write_folder(tmp_path / "weave")
+    label, mset, path, material = load_material(str(folder), tmp_path)
+    assert (label, path, material) == ("weave", folder, "mat")
+    assert mset.grid.beta_interpolation == "hermite"
+
+
+def test_a_folder_over_the_memory_budget_is_refused(tmp_path):
+    from mlvq.materialset import ArchiveLimitError, ArchiveLimits
+    folder = write_folder(tmp_path / "db")
+    with pytest.raises(ArchiveLimitError) as info:
+        MaterialSet.read(folder, ArchiveLimits(max_bytes=1000))
+    assert info.value.limit == "max_bytes"
+
+
 def test_hermite_and_linear_beta_differ(tmp_path):
     """The Hermite luminance is what the decode uses: linear P1 rows miss the oracle."""
     from dataclasses import replace
