@@ -251,6 +251,18 @@ def test_a_folder_over_the_memory_budget_is_refused(tmp_path):
     assert info.value.limit == "max_bytes"
 
 
+def test_negated_azimuths_agree_between_layouts(tmp_path):
+    """azimuth_sign -1 (codeBtf) negates phi_i, phi_v in angles and w.y in vectors alike."""
+    from mlvq.testing import to_vectors
+    mset = MaterialSet.read(write_folder(tmp_path / "db", code_btf=True))
+    assert mset.azimuth_sign == -1
+    coords = coords_of(*random_rows(2000, 8, 6), 8, 6)
+    ref = ReferenceEvaluator(mset)
+    # the vectors are float32 (to_vectors): agreement to their rounding, not to the last bit
+    assert rel_rmse(ref.evaluate("mat", to_vectors(coords), layout="vectors"),
+                    ref.evaluate("mat", coords)) < 1e-5
+
+
 def test_hermite_and_linear_beta_differ(tmp_path):
     """The Hermite luminance is what the decode uses: linear P1 rows miss the oracle."""
     from dataclasses import replace
