@@ -50,7 +50,7 @@ from mlvq.btfbase import is_btfbase_folder
 from mlvq.bench.report import Column, Table, write_json
 from mlvq.clients.render import build_coords, to_local, trace
 from mlvq.cli import add_command
-from mlvq.clients.scene import Camera, PointLight, Scene, Sphere
+from mlvq.clients.scene import Scene, camera_distance, sample_scene
 from mlvq.kernels import ReferenceEvaluator
 from mlvq.kernels.calibration import AUTO, QUALITIES, choose_quality
 from mlvq.kernels.opencl import Device, OpenCLEvaluator
@@ -60,8 +60,6 @@ from mlvq.testing import random_material_set, sizes_for_bytes
 logger = logging.getLogger(__name__)
 
 RESOLUTIONS = ((800, 600), (1280, 720), (1920, 1080))
-DISC_OF_HEIGHT = 0.863     # the sphere's silhouette spans this share of the image height
-FOV_DEG = 40.0
 DEFAULT_TILING = 512       # texels across the main frames' texture footprint
 TILINGS = (512, 1024, 2048, 4096, 8192)
 PATHS = ("reference", "kernel", "library", "http", "grpc", "shm")
@@ -88,12 +86,6 @@ PAPER_COLUMN = {"reference": "CPU", "library": "CLCPU", "kernel": "RawCL"}
 
 # -- the frame ---------------------------------------------------------------------------------
 
-def camera_distance(fov_deg: float = FOV_DEG, disc: float = DISC_OF_HEIGHT) -> float:
-    """Distance from a unit sphere at which its silhouette spans `disc` of the image height: the
-    silhouette cone's half-angle a has tan a = disc * tan(fov / 2), and sin a = 1 / distance."""
-    return 1.0 / math.sin(math.atan(disc * math.tan(math.radians(fov_deg) / 2)))
-
-
 def uv_scale(tiling: int, texels: tuple[int, int]) -> np.ndarray:
     """Tiles per sphere (u over the longitude, v pole to pole) for a texture footprint of `tiling`
     texels on each side. The visible cap has half-angle c = acos(1 / distance): it spans c / pi
@@ -104,17 +96,7 @@ def uv_scale(tiling: int, texels: tuple[int, int]) -> np.ndarray:
 
 def sphere_scene(width: int, height: int, material: str, texels: tuple[int, int],
                  tiling: int = DEFAULT_TILING) -> Scene:
-    d = camera_distance()
-    camera = Camera(position=np.array([0.0, 0.0, d]), look_at=np.zeros(3),
-                    up=np.array([0.0, 1.0, 0.0]), fov=FOV_DEG, width=width, height=height)
-    # the meridian points away from the camera: the u seam lies on the hidden side
-    ball = Sphere(name="ball", material=material, uv_scale=uv_scale(tiling, texels),
-                  two_sided=False, center=np.zeros(3), radius=1.0,
-                  pole=np.array([0.0, 1.0, 0.0]), meridian=np.array([0.0, 0.0, -1.0]))
-    # beside the camera, intensity set for unit irradiance at the sphere's nearest point
-    light_at = np.array([0.6, 0.8, d])
-    light = PointLight(light_at, np.full(3, (np.linalg.norm(light_at) - 1.0) ** 2))
-    return Scene(camera, [light], [ball], shadows=False)
+    return sample_scene(width, height, material, uv_scale(tiling, texels))
 
 
 @dataclass

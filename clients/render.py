@@ -13,7 +13,10 @@ Only rows that can contribute are sent: pixels with no surface, lights or viewer
 horizon, shadowed points and black lights are skipped before any coordinates are built, and the
 remaining rows go in one batch per material (all lights together), through the mlvq service
 (--url, repeatable) or a local evaluator (--local FILE.mlvq, --backend opencl|numpy). With
-neither, the packaged default material is rendered locally. Scene format: mlvq.clients.scene.
+neither, the packaged default material is rendered locally. Without a scene file, a local
+BTFbase folder is shown as its papers show a measured material (one sphere, the light beside the
+camera, a texel about a pixel), anything else in the default scene. Scene format:
+mlvq.clients.scene.
 The output's suffix picks its format: .exr (linear, with AOVs) or .png (sRGB preview).
 Frames of more than PROGRESS_ROWS rows report their progress on stderr.
 """
@@ -31,7 +34,7 @@ from typing import Callable, Protocol, Sequence
 import numpy as np
 
 from mlvq.clients.scene import (Scene, Surface, default_scene_json, dot, load_scene,
-                                parse_scene)
+                                parse_scene, sample_scene, texel_per_pixel_uv_scale)
 from mlvq.clients.cli import add_connection_arguments, urls_from
 from mlvq.cli import add_command
 from mlvq.kernels.colour import linear_to_srgb
@@ -393,10 +396,18 @@ def material_mapping(specs: Sequence[str]) -> dict[str | None, str]:
     return out
 
 
-def build_scene(args: argparse.Namespace, available: list[str]) -> Scene:
+def build_scene(args: argparse.Namespace, available: list[str],
+                texels: dict[str, tuple[int, int]] | None = None) -> Scene:
+    """The scene JSON given; else, for a measured material (`texels`: the sizes of a local
+    BTFbase import), the papers' sphere of it; else the default scene."""
     mapping = material_mapping(args.material)
     if args.scene:
         scene = load_scene(args.scene)
+    elif texels:
+        name = mapping.get(None, available[0])
+        width, height = args.width or 640, args.height or 480
+        size = texels.get(name, next(iter(texels.values())))
+        scene = sample_scene(width, height, name, texel_per_pixel_uv_scale(width, height, size))
     else:
         first = [mapping[None]] if None in mapping else available
         scene = parse_scene(default_scene_json(first))
@@ -409,6 +420,14 @@ def build_scene(args: argparse.Namespace, available: list[str]) -> Scene:
         scene.shadows = False
     scene.check_materials(available)
     return scene
+
+
+def measured_texels(backend: Backend) -> dict[str, tuple[int, int]] | None:
+    """Each material's (width, height) where the backend decodes a local BTFbase import."""
+    mset = getattr(backend, "mset", None)
+    if mset is None or "btfbase" not in mset.info:
+        return None
+    return {m.name: (m.width, m.height) for m in mset.materials.values()}
 
 
 def check_outputs(args: argparse.Namespace) -> None:
@@ -457,7 +476,7 @@ def run(args: argparse.Namespace) -> int:
     check_outputs(args)
     backend = open_backend(args)
     try:
-        scene = build_scene(args, backend.materials())
+        scene = build_scene(args, backend.materials(), measured_texels(backend))
         logger.info("rendering with the %s", backend.description)
         cam = scene.camera
         if cam.width * cam.height * len(scene.lights) > PROGRESS_ROWS:

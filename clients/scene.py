@@ -481,6 +481,41 @@ def load_scene(path: str | Path) -> Scene:
     return parse_scene(data)
 
 
+# the papers' frame of one measured material (Egert and Havran, section 6): a unit sphere whose
+# silhouette spans DISC_OF_HEIGHT of the image height, seen through a FOV_DEG vertical field of view
+DISC_OF_HEIGHT = 0.863
+FOV_DEG = 40.0
+
+
+def camera_distance(fov_deg: float = FOV_DEG, disc: float = DISC_OF_HEIGHT) -> float:
+    """Distance from a unit sphere at which its silhouette spans `disc` of the image height: the
+    silhouette cone's half-angle a has tan a = disc * tan(fov / 2), and sin a = 1 / distance."""
+    return 1.0 / math.sin(math.atan(disc * math.tan(math.radians(fov_deg) / 2)))
+
+
+def sample_scene(width: int, height: int, material: str, uv_scale: np.ndarray) -> Scene:
+    """One material as its papers show it: the unit sphere of the papers' frame with the point
+    light beside the camera, intensity set for unit irradiance at the sphere's nearest point."""
+    d = camera_distance()
+    camera = Camera(position=np.array([0.0, 0.0, d]), look_at=np.zeros(3),
+                    up=np.array([0.0, 1.0, 0.0]), fov=FOV_DEG, width=width, height=height)
+    # the meridian points away from the camera: the u seam lies on the hidden side
+    ball = Sphere(name="ball", material=material, uv_scale=np.asarray(uv_scale, np.float64),
+                  two_sided=False, center=np.zeros(3), radius=1.0,
+                  pole=np.array([0.0, 1.0, 0.0]), meridian=np.array([0.0, 0.0, -1.0]))
+    light_at = np.array([0.6, 0.8, d])
+    light = PointLight(light_at, np.full(3, (np.linalg.norm(light_at) - 1.0) ** 2))
+    return Scene(camera, [light], [ball], shadows=False)
+
+
+def texel_per_pixel_uv_scale(width: int, height: int, texels: tuple[int, int]) -> np.ndarray:
+    """uv_scale of `sample_scene` at which a texel is about a pixel at the sphere's centre: its
+    image radius r = DISC_OF_HEIGHT * height / 2 pixels spans about a radian there, and u runs
+    over 2 pi of longitude, v over pi from pole to pole."""
+    r = DISC_OF_HEIGHT * height / 2
+    return np.array([2 * math.pi * r / texels[0], math.pi * r / texels[1]])
+
+
 def default_scene_json(materials: list[str], width: int = 640, height: int = 480) -> dict[str, Any]:
     """A sphere on a textured floor under one point light and a dim sky-like directional fill;
     the sphere gets the first material, the floor the second (or the first again)."""

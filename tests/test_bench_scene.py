@@ -13,6 +13,7 @@ import pytest
 from mlvq.bench import accuracy, scene
 from mlvq.cli import main
 from mlvq.clients.render import trace
+from mlvq.clients.scene import DISC_OF_HEIGHT
 from mlvq.kernels import PRESETS, ReferenceEvaluator
 from mlvq.kernels.calibration import QUALITIES
 from mlvq.kernels.opencl import OpenCLEvaluator
@@ -26,7 +27,7 @@ def test_sphere_counts_match_the_papers_table_2(k):
     assert abs(frame.evaluations / want - 1) < 0.005, (frame.evaluations, want)
     assert abs(frame.coverage - scene.PAPER["coverage"][k]) < 0.005
     # the disc of radius 0.4315 h: the count is its area to within the pixel grid's rounding
-    assert abs(frame.evaluations / (math.pi * (scene.DISC_OF_HEIGHT / 2 * h) ** 2) - 1) < 0.002
+    assert abs(frame.evaluations / (math.pi * (DISC_OF_HEIGHT / 2 * h) ** 2) - 1) < 0.002
     # rows are the frame's: unit directions, the viewer above the horizon everywhere
     wv = frame.coords[:, 5:8]
     assert np.allclose(np.linalg.norm(wv, axis=1), 1, atol=1e-6) and (wv[:, 2] > -1e-6).all()

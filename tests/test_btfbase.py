@@ -263,6 +263,16 @@ def test_negated_azimuths_agree_between_layouts(tmp_path):
                     ref.evaluate("mat", coords)) < 1e-5
 
 
+def test_render_shows_a_folder_on_the_papers_sphere(tmp_path, capsys):
+    """A folder without a scene file: one sphere under the one light beside the camera (the
+    default scene, for a .mlvq of the default kind, has two lights)."""
+    from mlvq.cli import main
+    folder = write_folder(tmp_path / "db")
+    assert main(["render", "--local", str(folder), "--backend", "numpy", "--width", "64",
+                 "--height", "48", "-o", str(tmp_path / "ball.png")]) == 0
+    assert "64x48, 1 light(s)" in capsys.readouterr().err
+
+
 def test_hermite_and_linear_beta_differ(tmp_path):
     """The Hermite luminance is what the decode uses: linear P1 rows miss the oracle."""
     from dataclasses import replace
