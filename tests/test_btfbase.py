@@ -460,8 +460,8 @@ def test_a_broken_folder_is_never_served(tmp_path):
     assert not core.registry.sets()
 
 
-def test_conversion_of_a_real_256_material_takes_seconds(real_folders, tmp_path):
-    """Not a timing assertion: the conversion runs (its time is measured in docs/benchmarks.md)."""
+def test_a_real_256_material_converts(real_folders, tmp_path):
+    """The 256^2 fabric converts whole (its time is measured in docs/benchmarks.md, not here)."""
     from mlvq.cli import main
     folder = tmp_path / "proposte"
     shutil.copytree(real_folders / "proposte", folder)
