@@ -101,7 +101,7 @@ def _write_database(folder: Path, prefix: str, rng, hdr_model: bool, unit: float
         "PDF4Dslices": rng.integers(0, n3, (n4, n_phi)),
         "PDF4Dscale": rng.uniform(0.9, 1.1, (n4, n_phi)),
     }
-    tables["PDF3Dscale"][0, 0] = 0.0  # below the load floor
+    tables["PDF3Dscale"][0, 0] = tables["PDF2Dscale"][0, 0] = 0.0  # below the load floors
     for stem, table in tables.items():
         _write_table(folder / f"{prefix}_{stem}.txt", table)
 
@@ -271,6 +271,12 @@ def test_render_shows_a_folder_on_the_papers_sphere(tmp_path, capsys):
     assert main(["render", "--local", str(folder), "--backend", "numpy", "--width", "64",
                  "--height", "48", "-o", str(tmp_path / "ball.png")]) == 0
     assert "64x48, 1 light(s)" in capsys.readouterr().err
+
+
+def test_scale_floors_applied_at_load(tmp_path):
+    """The original floors PDF3D scales at 1e-6 and PDF2D luminance scales at 1e-12 on load."""
+    mset = MaterialSet.read(write_folder(tmp_path / "db"))
+    assert mset.p3_scale[0, 0] == np.float32(1e-6) and mset.p2_scale[0, 0] == np.float32(1e-12)
 
 
 def test_hermite_and_linear_beta_differ(tmp_path):
