@@ -5,8 +5,8 @@ A folder holds `all_materialInfo.txt`, the shared codebooks `all_*.txt` (or, wit
 database, each material's own `NAME_*.txt`) and, per material, `NAME_materialInfo.txt` and
 `NAME_PDF6D*.txt`; optionally `tile_map.txt` and `scale.txt`. Every table is parsed in full and
 checked (its header against its rows, every index against the table it points into) before a
-set is returned: an error is one `MLVQFormatError` naming the file and the line. Tables are parsed whole by NumPy; only a table that fails is scanned line by line to
-name the line.
+set is returned: an error is one `MLVQFormatError` naming the file and the line. Tables are
+parsed whole by NumPy; only a table that fails is scanned line by line to name the line.
 """
 
 from __future__ import annotations
@@ -246,7 +246,8 @@ def _read_tile_map(folder: Path) -> np.ndarray | None:
     body = [ln for ln in lines.lines[lines.at:] if ln.strip()]
     if len(body) != w * h:
         raise MLVQFormatError(f"{path.name} line {lines.at + len(body) + 1}",
-                              f"the header declares {w} x {h} = {w * h} entries, the file has {len(body)}")
+                              f"the header declares {w} x {h} = {w * h} entries, the file has "
+                              f"{len(body)}")
     xy = np.empty((w * h, 2), np.int64)
     for k, line in enumerate(body):
         parts = line.split()
