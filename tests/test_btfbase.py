@@ -436,6 +436,18 @@ def test_separate_database_index_names_its_own_table(tmp_path):
                                 "for b_PDF2Dcolours.txt (4 rows)")
 
 
+@pytest.mark.parametrize("text, message", [
+    ("2 2\n0 0\n1 1\n2 2\n", "tile_map.txt line 5: the header declares 2 x 2 = 4 entries, "
+     "the file has 3"),
+    ("2 1\n0 0\n1 x\n", "tile_map.txt line 3: 'x' is not an integer"),
+    ("0 3\n", "tile_map.txt line 1: tile map size 0 x 3 must be positive"),
+])
+def test_malformed_tile_map_names_its_line(tmp_path, text, message):
+    folder = write_folder(tmp_path / "db")
+    (folder / "tile_map.txt").write_text(text)
+    assert _refused(folder).startswith(message)
+
+
 def test_mixed_hdr_and_ldr_is_refused(tmp_path):
     folder = write_folder(tmp_path / "db", materials=(("a", 0, 0, 4, 4), ("b", 0, 0, 4, 4)))
     _edit_line(folder / "b_materialInfo.txt", 1,
