@@ -478,6 +478,25 @@ def test_a_broken_folder_is_never_served(tmp_path):
     assert not core.registry.sets()
 
 
+@pytest.mark.slow
+def test_serve_a_folder_end_to_end(tmp_path):
+    """`mlvq serve --material FOLDER` as a process: its answers are the reference's."""
+    import httpx
+    from test_service_process import start, stop
+    folder = write_folder(tmp_path / "weave", hdr=2.5)
+    proc, port, _ = start(["--material", str(folder), "--backend", "numpy"])
+    try:
+        coords = coords_of(*random_rows(300, 8, 6), 8, 6).astype(np.float32)
+        r = httpx.post(f"http://127.0.0.1:{port}/evaluate?material=mat", content=coords.tobytes(),
+                       timeout=30)
+        assert r.status_code == 200, r.text
+        got = np.frombuffer(r.content, np.float32).reshape(-1, 3)
+        want = ReferenceEvaluator(MaterialSet.read(folder), np.float32).evaluate("mat", coords)
+        np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-7)
+    finally:
+        stop(proc)
+
+
 def test_a_real_256_material_converts(real_folders, tmp_path):
     """The 256^2 fabric converts whole (its time is measured in docs/benchmarks.md, not here)."""
     from mlvq.cli import main
