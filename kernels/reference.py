@@ -13,6 +13,7 @@ from mlvq.kernels import parametrization as pm
 from mlvq.kernels.calibration import choose_quality
 from mlvq.kernels.colour import to_rgb
 from mlvq.kernels.presets import float16_codebooks, get_preset
+from mlvq.kernels.sampling import Sample, Sampler
 from mlvq.materialset import MaterialSet
 
 CHUNK_ROWS = 1 << 15
@@ -52,6 +53,7 @@ class ReferenceEvaluator:
         self.materials = materials
         self.dtype = np.dtype(dtype)
         self._compact: MaterialSet | None = None  # the float16-rounded set of compact presets
+        self._sampler = Sampler()
         self._released = False
 
     # -- the rest of kernels.evaluator.Evaluator --------------------------------------------------
@@ -66,6 +68,7 @@ class ReferenceEvaluator:
 
     def release(self) -> None:
         self._compact = None
+        self._sampler.forget()
         self._released = True
 
     @property
@@ -84,14 +87,7 @@ class ReferenceEvaluator:
         optional) is False. `quality="auto"` (with an optional `max_error`) picks the preset by
         this evaluator's calibration (kernels/calibration.py); `out`, if given, receives the
         answer (see kernels.evaluator)."""
-        if self._released:
-            raise RuntimeError("this evaluator has been released")
-        self.materials.material(material)  # raises the KeyError naming what exists
-        preset = get_preset(choose_quality(self, quality, max_error))
-        mset = self.materials
-        if preset.compact:
-            self.prepare(preset.name, layout)
-            mset = self._compact
+        preset, mset = self._codebooks(material, quality, max_error)
         mat = mset.materials[material]
         coords = np.asarray(coords)
         width = pm.LAYOUT_WIDTH[layout]
@@ -115,6 +111,45 @@ class ReferenceEvaluator:
         full[kept] = rgb
         return full
 
+    # -- importance sampling (kernels/sampling.py, docs/specification.md section 8) -----------
+    def _codebooks(self, material: str, quality: str, max_error: float | None):
+        """The preset a request decodes with, and the codebooks (or their float16 copy) it reads."""
+        if self._released:
+            raise RuntimeError("this evaluator has been released")
+        self.materials.material(material)  # raises the KeyError naming what exists
+        preset = get_preset(choose_quality(self, quality, max_error))
+        if preset.compact:
+            self.prepare(preset.name)
+            return preset, self._compact
+        return preset, self.materials
+
+    def pdf(self, material: str, coords: np.ndarray, quality: str = "standard",
+            layout: str = pm.ANGLES, *, max_error: float | None = None) -> np.ndarray:
+        """[N] float64: the pdf per solid angle with which `sample` picks each row's light
+        direction; 0 below either horizon, NaN for invalid rows."""
+        preset, mset = self._codebooks(material, quality, max_error)
+        return self._sampler.pdf(mset, mset.materials[material], coords, preset, layout)
+
+    def evaluate_pdf(self, material: str, coords: np.ndarray, quality: str = "standard",
+                     layout: str = pm.ANGLES, *, max_error: float | None = None):
+        """(evaluate, pdf) of the same rows with the same preset."""
+        preset, _ = self._codebooks(material, quality, max_error)
+        return (self.evaluate(material, coords, preset.name, layout),
+                self.pdf(material, coords, preset.name, layout))
+
+    def sample(self, material: str, rows: np.ndarray, quality: str = "standard",
+               layout: str = pm.ANGLES, *, max_error: float | None = None) -> Sample:
+        """Light directions drawn by importance from the codebooks for rows of
+        `kernels.sampling.SAMPLE_COLUMNS[layout]` (the texel, the view, xi1, xi2 in [0, 1)),
+        with the value decoded there and the pdf per solid angle. Rows with NaN, a view below
+        the horizon or xi outside [0, 1) are NaN."""
+        preset, mset = self._codebooks(material, quality, max_error)
+        coords, valid = self._sampler.directions(mset, mset.materials[material], rows, preset,
+                                                 layout)
+        value, pdf = self.evaluate_pdf(material, coords, preset.name, layout)
+        light = coords[:, 2:4] if layout == pm.ANGLES else coords[:, 2:5]
+        return Sample(light, value, np.where(valid, pdf, np.nan))
+
     def _decode(self, s: MaterialSet, mat, coords, preset, layout) -> np.ndarray:
         g, dt = s.grid, self.dtype
         q = pm.onion_from_coords(coords, layout, dt)
@@ -125,24 +160,13 @@ class ReferenceEvaluator:
             return rgb
         q = pm.Onion(*(f[rows] for f in q))
 
-        texel, w6 = pm.taps_texels(q.u, q.v, mat.width, mat.height, preset.bilinear_texel)
-        phi = pm.taps_cyclic(q.phi_v, g.n_phi, preset.nearest_view)
-        theta = pm.taps_linear(pm.axis_position(q.theta_v, 0.0, pm.HALF_PI, g.n_theta),
-                               g.n_theta, preset.nearest_view)
         alpha = pm.taps_linear(pm.axis_position(q.alpha, -pm.HALF_PI, pm.HALF_PI, g.n_alpha),
                                g.n_alpha, preset.nearest_light)
         beta = pm.taps_linear(pm.beta_position(q, g.n_beta, g.beta_spacing), g.n_beta,
                               preset.nearest_light)
 
         # Axes of the gathered arrays: [row, texel, phi_v, theta_v, alpha, beta].
-        k4 = mat.p6_index.reshape(-1)[texel]                                   # [N, T]
-        s6 = mat.p6_scale.reshape(-1)[texel].astype(dt)
-        ip = phi.index[:, None, :]
-        k3 = s.p4_index[k4[:, :, None], ip]                                    # [N, T, P]
-        s4 = s.p4_scale[k4[:, :, None], ip].astype(dt)
-        iq = theta.index[:, None, None, :]
-        mrow = s.p3_index[k3[..., None], iq]                                   # [N, T, P, Q]
-        s3 = s.p3_scale[k3[..., None], iq].astype(dt)
+        mrow, weight = view_rows(s, mat, q, preset, dt)                        # [N, T, P, Q]
         lum, chroma = s.m[mrow, 0], s.m[mrow, 1]
 
         ia = alpha.index[:, None, None, None, :]
@@ -158,9 +182,28 @@ class ReferenceEvaluator:
         c12 = ((c_ab * wb[..., None]).sum(-2) * wa[..., None]).sum(-2)        # [N, T, P, Q, 2]
 
         colour = np.maximum(to_rgb(s.color_model, y, c12[..., 0], c12[..., 1]), 0)  # [..., 3]
-        weight = (w6.astype(dt) * s6)[:, :, None, None] \
-            * (phi.weight.astype(dt)[:, None, :] * s4)[..., None] \
-            * (theta.weight.astype(dt)[:, None, None, :] * s3)
         value = (colour * weight[..., None]).reshape(len(rows), -1, 3).sum(1)
         rgb[rows] = value * dt.type(mat.rgb_scale)
         return rgb
+
+
+def view_rows(s: MaterialSet, mat, q: pm.Onion, preset, dt: np.dtype):
+    """The levels above the light: the m rows [N, T, P, Q] of each (texel, phi_v, theta_v) tap
+    and their weights, the interpolation weights times the scales s6 * s4 * s3."""
+    g = s.grid
+    texel, w6 = pm.taps_texels(q.u, q.v, mat.width, mat.height, preset.bilinear_texel)
+    phi = pm.taps_cyclic(q.phi_v, g.n_phi, preset.nearest_view)
+    theta = pm.taps_linear(pm.axis_position(q.theta_v, 0.0, pm.HALF_PI, g.n_theta),
+                           g.n_theta, preset.nearest_view)
+    k4 = mat.p6_index.reshape(-1)[texel]                                       # [N, T]
+    s6 = mat.p6_scale.reshape(-1)[texel].astype(dt)
+    ip = phi.index[:, None, :]
+    k3 = s.p4_index[k4[:, :, None], ip]                                        # [N, T, P]
+    s4 = s.p4_scale[k4[:, :, None], ip].astype(dt)
+    iq = theta.index[:, None, None, :]
+    mrow = s.p3_index[k3[..., None], iq]                                       # [N, T, P, Q]
+    s3 = s.p3_scale[k3[..., None], iq].astype(dt)
+    weight = (w6.astype(dt) * s6)[:, :, None, None] \
+        * (phi.weight.astype(dt)[:, None, :] * s4)[..., None] \
+        * (theta.weight.astype(dt)[:, None, None, :] * s3)
+    return mrow, weight

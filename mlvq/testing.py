@@ -190,3 +190,33 @@ def frame_coords(n: int, seed: int = 0, tiles: float = 8.0, dtype=np.float32) ->
     u, v = tiles * x / 2, tiles * y / 2
     return np.stack([u, v, np.arccos(wi[:, 2]), np.arctan2(wi[:, 1], wi[:, 0]),
                      np.arccos(wv[:, 2]), np.arctan2(wv[:, 1], wv[:, 0])], 1).astype(dtype)
+
+
+def analytic_material_set(luminance, grid: Grid | None = None, name: str = "analytic") -> MaterialSet:
+    """A grey, isotropic, uniform material whose luminance at the grid samples is
+    `luminance(theta_v, alpha, beta)` (float64 arrays broadcast over [n_theta, n_alpha, n_beta]):
+    each (theta_v, alpha) sample gets its own P1 row, so the decode interpolates the function
+    piecewise-linearly and nothing else. For sampling tests: a Lambertian tree is
+    `rho / pi * cos(alpha) * cos(beta)` (that is cos(theta_i))."""
+    from mlvq.kernels.parametrization import HALF_PI, beta_samples
+    grid = grid or Grid(n_phi=1, n_theta=5, n_alpha=33, n_beta=33)
+    tv = np.linspace(0, HALF_PI, grid.n_theta)[:, None, None]
+    alpha = np.linspace(-HALF_PI, HALF_PI, grid.n_alpha)[None, :, None]
+    beta = beta_samples(grid.n_beta, grid.beta_spacing)[None, None, :]
+    y = np.broadcast_to(luminance(tv, alpha, beta), (grid.n_theta, grid.n_alpha, grid.n_beta))
+    nq, na = grid.n_theta, grid.n_alpha
+    one = np.ones((1, 1), np.float32)
+    mset = MaterialSet(
+        color_model="ycbcr", grid=grid,
+        p4_index=np.zeros((1, grid.n_phi), np.uint32), p4_scale=np.ones((1, grid.n_phi), np.float32),
+        p3_index=np.arange(nq, dtype=np.uint32)[None, :], p3_scale=np.ones((1, nq), np.float32),
+        m=np.stack([np.arange(nq), np.zeros(nq)], axis=1).astype(np.uint32),
+        p2_index=np.arange(nq * na, dtype=np.uint32).reshape(nq, na),
+        p2_scale=np.ones((nq, na), np.float32),
+        p1=y.reshape(nq * na, grid.n_beta).astype(np.float32),
+        i2=np.zeros((1, na), np.uint32), i1=np.zeros((1, grid.n_beta), np.uint32),
+        c=np.zeros((1, 2), np.float32),
+        materials={name: Material(name=name, p6_index=np.zeros((1, 1), np.uint32), p6_scale=one)},
+        info={"source": "mlvq.testing.analytic_material_set"})
+    mset.validate()
+    return mset
