@@ -132,7 +132,13 @@ class ServiceSource:
                                     layout=VECTORS, mask=mask, max_error=max_error)
 
 
-def open_source(props) -> LocalSource | ServiceSource:
+def open_source(props, urls: list[str] | None) -> LocalSource | ServiceSource:
+    """The plugin's `filename` or `url`; `urls` (register's) override both."""
+    if urls:
+        for key in ("filename", "url", "backend"):
+            if key in props:
+                props.mark_queried(key)  # overridden, not forgotten: Mitsuba warns of unread ones
+        return ServiceSource(urls)
     if ("url" in props) == ("filename" in props):
         raise ValueError("mlvq BSDF: give exactly one of 'filename' (a .mlvq file) and 'url' "
                          "(mlvq servers, comma-separated)")
@@ -141,18 +147,21 @@ def open_source(props) -> LocalSource | ServiceSource:
     backend = str(props.get("backend", "numpy"))
     if backend not in ("numpy", "opencl"):
         raise ValueError(f"mlvq BSDF: backend {backend!r} is not one of numpy, opencl")
-    return LocalSource(str(props["filename"]), backend)
+    # relative to the scene file, as Mitsuba's own plugins resolve theirs
+    path = mi.file_resolver().resolve(str(props["filename"]))
+    return LocalSource(str(path), backend)
 
 
 # -- the plugin --------------------------------------------------------------------------------
 
-def make_bsdf_class():
-    """The plugin's class for the current variant (mi.BSDF differs per variant)."""
+def make_bsdf_class(urls: list[str] | None = None):
+    """The plugin's class for the current variant (mi.BSDF differs per variant); `urls`, if
+    given, send every instance's decode to those servers."""
 
     class MLVQBSDF(mi.BSDF):
         def __init__(self, props):
             mi.BSDF.__init__(self, props)
-            self.source = open_source(props)
+            self.source = open_source(props, urls)
             names = self.source.materials()
             if "material" not in props and len(names) != 1:
                 raise ValueError(f"mlvq BSDF: {self.source.where} has several materials: name "
@@ -251,8 +260,9 @@ def make_bsdf_class():
     return MLVQBSDF
 
 
-def register() -> None:
-    """Register the plugin `mlvq` for the current variant (and set up wavefront mode)."""
+def register(urls: list[str] | None = None) -> None:
+    """Register the plugin `mlvq` for the current variant (and set up wavefront mode); with
+    `urls`, every mlvq BSDF decodes on those servers whatever its filename or url says."""
     variant = mi.variant()
     if variant is None:
         raise MitsubaSetupError("mlvq.clients.mitsuba: call mi.set_variant(...) first "
@@ -271,11 +281,11 @@ def register() -> None:
                                     f"Mitsuba's kernels (\"Cannot select fmaximum\"): {LLVM_FIX}")
         dr.set_flag(dr.JitFlag.SymbolicLoops, False)
         dr.set_flag(dr.JitFlag.SymbolicCalls, False)
-    cls = make_bsdf_class()
+    cls = make_bsdf_class(urls)
     mi.register_bsdf(PLUGIN, lambda props: cls(props))
 
 
-def use_variant(variant: str) -> None:
+def use_variant(variant: str, urls: list[str] | None = None) -> None:
     """mi.set_variant and register(), with one line naming the fix where the variant cannot
     start (no LLVM for llvm_ad_rgb)."""
     try:
@@ -288,7 +298,7 @@ def use_variant(variant: str) -> None:
     except (ValueError, AttributeError) as exc:
         raise MitsubaSetupError(f"Mitsuba has no variant {variant!r} (it has: "
                                 f"{', '.join(mi.variants())}): {exc}") from None
-    register()
+    register(urls)
 
 
 if mi.variant() is not None:

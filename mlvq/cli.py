@@ -4,6 +4,7 @@
     serve                     mlvq.service.cli        (extra: service)
     client                    mlvq.clients.cli        (extra: client)
     render                    mlvq.clients.render     (extra: client)
+    mitsuba                   mlvq.clients.mitsuba_cli (extra: mitsuba)
     synth, compress, metrics  mlvq.encoder.cli        (extra: encoder)
     bench ...                 mlvq.bench.cli
 
@@ -29,6 +30,7 @@ SUBCOMMAND_MODULES = (
     ("mlvq.service.cli", "service", ("serve",)),
     ("mlvq.clients.cli", "client", ("client",)),
     ("mlvq.clients.render", "client", ("render",)),
+    ("mlvq.clients.mitsuba_cli", "mitsuba", ("mitsuba",)),
     ("mlvq.encoder.cli", "encoder", ("synth", "compress", "metrics")),
     ("mlvq.bench.cli", None, ("bench",)),
 )

@@ -8,6 +8,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from mlvq.service.config import ServiceConfig
@@ -73,3 +74,18 @@ def test_a_missing_environment_is_one_clear_line(tmp_path):
                           env={**os.environ, "PYTHON": str(tmp_path / "no-python")})
     assert proc.returncode == 1
     assert "run 'bash scripts/setup.sh' first" in proc.stderr and proc.stderr.count("\n") == 1
+
+
+def test_mitsuba_render_sh(tmp_path):
+    pytest.importorskip("mitsuba")
+    run(["bash", "examples/mitsuba/render.sh"], timeout=1200, PORT=str(free_port()),
+        OUT=str(tmp_path), SPP="2", WIDTH="48", HEIGHT="27")
+    import OpenEXR
+    images = {}
+    for name in ("importance", "cosine", "service"):
+        assert (tmp_path / f"{name}.png").stat().st_size > 0, name
+        with OpenEXR.File(str(tmp_path / f"{name}.exr")) as f:
+            images[name] = np.asarray(next(iter(f.channels().values())).pixels, np.float64)
+    # the same samples through the service: the same image up to float32 decoding
+    np.testing.assert_allclose(images["service"], images["cosine"], rtol=1e-3, atol=1e-4)
+    assert images["importance"].mean() == pytest.approx(images["cosine"].mean(), rel=0.2)

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -14,6 +15,7 @@ mi = pytest.importorskip("mitsuba")
 mm = pytest.importorskip("mlvq.clients.mitsuba")
 from mitsuba.chi2 import BSDFAdapter, ChiSquareTest, SphericalDomain  # noqa: E402
 
+from mlvq.cli import main  # noqa: E402
 from mlvq.kernels import make_evaluator  # noqa: E402
 from mlvq.kernels.reference import ReferenceEvaluator  # noqa: E402
 from mlvq.materialset import Grid, MaterialSet, default_material_path  # noqa: E402
@@ -253,3 +255,36 @@ def test_one_call_is_one_batch(files, monkeypatch):
         counts.append(len(calls))
     assert counts[0] == counts[1] <= 12, counts
     assert max(calls) > 32 * 32  # a whole wavefront in one call
+
+
+# -- mlvq mitsuba ------------------------------------------------------------------------------
+
+SCENE = Path(__file__).resolve().parents[1] / "examples" / "mitsuba" / "sphere.xml"
+
+
+@needs_llvm
+def test_mlvq_mitsuba_renders_the_example_in_passes(tmp_path, capsys):
+    out = tmp_path / "s.exr"
+    argv = ["mitsuba", str(SCENE), "-o", str(out), "--png", str(tmp_path / "s.png"),
+            "--spp", "3", "--pass-spp", "2", "-D", "width=16", "-D", "height=9"]
+    assert main(argv) == 0
+    err = capsys.readouterr().err
+    assert "pass 1 of 2 (2 of 3 spp)" in err and "pass 2 of 2 (3 of 3 spp)" in err
+    image = np.asarray(mi.Bitmap(str(out)))
+    assert image.shape == (9, 16, 3) and np.isfinite(image).all() and image.max() > 0
+    assert (tmp_path / "s.png").stat().st_size > 0
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["-o", "x.png"], "-o x.png: the name must end in .exr"),
+    (["-o", "x.exr", "-D", "width"], "-D width: expected KEY=VALUE"),
+    (["-o", "x.exr", "--spp", "0", "-D", "width=4", "-D", "height=4"],
+     "--spp and --pass-spp must be at least 1"),
+    (["-o", "x.exr", "-D", "ball=nope", "-D", "width=4", "-D", "height=4"],
+     "material 'nope' is not in"),
+])
+def test_mlvq_mitsuba_errors_are_one_line(tmp_path, capsys, argv, message):
+    assert main(["mitsuba", str(SCENE), *[str(tmp_path / a) if a.endswith(".exr") else a
+                                          for a in argv]]) == 1
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("mlvq mitsuba: error:") and message in err and "\n" not in err, err
