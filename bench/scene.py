@@ -656,9 +656,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--json", type=Path, default=Path("results/bench_scene.json"),
                    help="write the result here (default: results/bench_scene.json)")
     p.add_argument("--plot", type=Path, default=None, help="PNG of run time against error")
+    from mlvq.bench.mitsuba import add_mitsuba_arguments
+    add_mitsuba_arguments(p)
 
 
 def main(args: argparse.Namespace) -> int:
+    if args.renderer == "mitsuba":
+        from mlvq.bench.mitsuba import main_mitsuba
+        return main_mitsuba(args)
     for quality in {*args.presets, *args.tiling_presets} - {AUTO}:
         choose_quality(None, quality)  # the one "unknown quality" error (needs no evaluator)
     for path in args.paths:

@@ -144,11 +144,11 @@ class ReferenceEvaluator:
         with the value decoded there and the pdf per solid angle. Rows with NaN, a view below
         the horizon or xi outside [0, 1) are NaN."""
         preset, mset = self._codebooks(material, quality, max_error)
-        coords, valid = self._sampler.directions(mset, mset.materials[material], rows, preset,
-                                                 layout)
-        value, pdf = self.evaluate_pdf(material, coords, preset.name, layout)
+        coords, pdf = self._sampler.directions(mset, mset.materials[material], rows, preset,
+                                               layout)
+        value = self.evaluate(material, coords, preset.name, layout)
         light = coords[:, 2:4] if layout == pm.ANGLES else coords[:, 2:5]
-        return Sample(light, value, np.where(valid, pdf, np.nan))
+        return Sample(light, value, pdf)
 
     def _decode(self, s: MaterialSet, mat, coords, preset, layout) -> np.ndarray:
         g, dt = s.grid, self.dtype

@@ -117,21 +117,25 @@ def invert_linear(f0: np.ndarray, f1: np.ndarray, target: np.ndarray) -> np.ndar
 
 def invert_sin_cos(b0, h, f0, f1, target) -> np.ndarray:
     """delta in [0, h] with sin_cos_cell(..., delta) = target: Newton's steps kept inside a
-    shrinking bracket (bisection where a step would leave it)."""
-    lo, hi = np.zeros_like(b0), h.copy()
+    shrinking bracket (bisection where a step would leave it), on the rows not yet converged."""
     delta = h * invert_linear(f0, f1, target / np.where(h > 0, h, 1))  # cos taken as constant
+    lo, hi = np.zeros_like(b0), h.copy()
     tolerance = NEWTON_TOLERANCE * sin_cos_cell(b0, h, f0, f1, h)
+    rows = np.arange(len(b0))
     for _ in range(NEWTON_STEPS):
-        err = sin_cos_cell(b0, h, f0, f1, delta) - target
-        if not (np.abs(err) > tolerance).any():
+        b, w, g0, g1, x = b0[rows], h[rows], f0[rows], f1[rows], delta[rows]
+        err = sin_cos_cell(b, w, g0, g1, x) - target[rows]
+        open_ = np.abs(err) > tolerance[rows]
+        rows, b, w, g0, g1, x, err = (a[open_] for a in (rows, b, w, g0, g1, x, err))
+        if rows.size == 0:
             break
-        lo = np.where(err <= 0, delta, lo)
-        hi = np.where(err > 0, delta, hi)
-        slope = (f0 + (f1 - f0) * delta / h) * np.cos(b0 + delta)
+        lo[rows] = np.where(err <= 0, x, lo[rows])
+        hi[rows] = np.where(err > 0, x, hi[rows])
+        slope = (g0 + (g1 - g0) * x / w) * np.cos(b + x)
         with np.errstate(invalid="ignore", divide="ignore"):
-            step = delta - err / slope
-        inside = np.isfinite(step) & (step >= lo) & (step <= hi)
-        delta = np.where(inside, step, 0.5 * (lo + hi))
+            step = x - err / slope
+        inside = np.isfinite(step) & (step >= lo[rows]) & (step <= hi[rows])
+        delta[rows] = np.where(inside, step, 0.5 * (lo[rows] + hi[rows]))
     return delta
 
 
@@ -177,12 +181,13 @@ class Sampler:
         total = (weight * self.tables(s).alpha_cdf[lum, -1]).sum(axis=1)
         return weight, lum, total
 
-    def luminance_pdf(self, s: MaterialSet, mat, q: pm.Onion, preset: Preset) -> np.ndarray:
-        """The pdf per solid angle of the luminance part, for visible rows of q; NaN where
-        the view's total luminance is 0 (the sampler is then all cosine)."""
+    def onion_pdf(self, s: MaterialSet, q: pm.Onion, mixture) -> np.ndarray:
+        """The pdf per solid angle at the (alpha, beta) of visible rows q, given their view
+        mixture (`_mixture`): the luminance part and the cosine share, or the cosine alone
+        where the view's total luminance is 0."""
         t = self.tables(s)
         g = s.grid
-        weight, lum, total = self._mixture(s, mat, q, preset)
+        weight, lum, total = mixture
         alpha = pm.taps_linear(pm.axis_position(q.alpha, -pm.HALF_PI, pm.HALF_PI, g.n_alpha),
                                g.n_alpha)
         beta = pm.taps_linear(pm.beta_position(q, g.n_beta, g.beta_spacing), g.n_beta)
@@ -191,8 +196,10 @@ class Sampler:
         y_b = (t.p1[p1_row[..., None], beta.index[:, None, None, :]]
                * beta.weight[:, None, None, :]).sum(-1)
         y = (y_b * t.p2_scale[lum[..., None], ia] * wa).sum(-1)                  # [N, K]
+        cosine = np.cos(q.alpha) * np.cos(q.beta) / np.pi   # cos(theta_i) / pi
         with np.errstate(invalid="ignore", divide="ignore"):
-            return np.where(total > 0, (weight * y).sum(1) / total, np.nan)
+            return np.where(total > 0, (1 - DEFENSIVE) * (weight * y).sum(1) / total
+                            + DEFENSIVE * cosine, cosine)
 
     def pdf(self, s: MaterialSet, mat, coords: np.ndarray, preset: Preset,
             layout: str = pm.ANGLES) -> np.ndarray:
@@ -204,17 +211,15 @@ class Sampler:
         rows = np.flatnonzero(q.visible)
         if rows.size:
             q = pm.Onion(*(f[rows] for f in q))
-            cosine = np.cos(q.alpha) * np.cos(q.beta) / np.pi   # cos(theta_i) / pi
-            lum = self.luminance_pdf(s, mat, q, preset)
-            out[rows] = np.where(np.isnan(lum), cosine,
-                                 (1 - DEFENSIVE) * lum + DEFENSIVE * cosine)
+            out[rows] = self.onion_pdf(s, q, self._mixture(s, mat, q, preset))
         return out
 
     def directions(self, s: MaterialSet, mat, rows: np.ndarray, preset: Preset,
                    layout: str = pm.ANGLES) -> tuple[np.ndarray, np.ndarray]:
         """Sampled light directions for sample rows: the evaluate rows [N, 6 or 8] of
-        (texel, light, view) in `layout`, and `valid` [N] (False: NaN, a view below the
-        horizon, xi outside [0, 1))."""
+        (texel, light, view) in `layout`, and their pdf [N] (NaN where the row is invalid: NaN,
+        a view below the horizon, xi outside [0, 1)). The pdf is the one `pdf` gives for
+        those rows, taken at the drawn (alpha, beta) without decoding the view again."""
         check_preset(preset)
         rows = np.asarray(rows, np.float64)
         width = SAMPLE_WIDTH[layout]
@@ -231,11 +236,15 @@ class Sampler:
         valid = q.visible & np.isfinite(xi).all(1) & (xi >= 0).all(1) & (xi < 1).all(1)
         alpha = np.zeros(n)
         beta = np.zeros(n)
+        pdf = np.full(n, np.nan)
         live = np.flatnonzero(valid)
         if live.size:
             ql = pm.Onion(*(f[live] for f in q))
-            alpha[live], beta[live] = self._sample_onion(s, mat, ql, preset, xi[live, 0],
-                                                         xi[live, 1])
+            mixture = self._mixture(s, mat, ql, preset)
+            a, b = self._sample_onion(s, ql, mixture, xi[live, 0], xi[live, 1])
+            alpha[live], beta[live] = a, b
+            pdf[live] = self.onion_pdf(s, ql._replace(alpha=a, beta=b, sin_beta=np.sin(b)),
+                                       mixture)
         # (alpha, beta) to the light direction around the view azimuth (section 2)
         a = -np.cos(beta) * np.sin(alpha)
         b = np.sin(beta)
@@ -247,12 +256,12 @@ class Sampler:
             light = np.stack([a * e[:, 0] - b * e[:, 1], a * e[:, 1] + b * e[:, 0], c], 1)
         coords = np.concatenate([view[:, :2], light, view[:, 2:]], axis=1)
         coords[~valid] = np.nan
-        return coords, valid
+        return coords, pdf
 
-    def _sample_onion(self, s: MaterialSet, mat, q: pm.Onion, preset: Preset,
-                      xi1: np.ndarray, xi2: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def _sample_onion(self, s: MaterialSet, q: pm.Onion, mixture, xi1: np.ndarray,
+                      xi2: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         t = self.tables(s)
-        weight, lum, total = self._mixture(s, mat, q, preset)
+        weight, lum, total = mixture
         n = len(xi1)
         # the cosine-weighted share, and every row of a view with no luminance
         cosine = (xi1 < DEFENSIVE) | ~(total > 0)
