@@ -6,9 +6,9 @@ Three measurements, each a table printed row by row, all in one JSON:
   light beside the camera) at each resolution, 1 spp, direct light only (path, max depth 2),
   rendered by `mi.render`; the frame time (median of --repeats) and the share of it spent in the
   plugin's calls to mlvq, for the values decoded by the float64 reference in this process, by
-  the OpenCL kernel in this process, and by `mlvq serve` over HTTP (loopback, cosine sampling:
-  the service has no sampling route). Shared memory is not measured (the plugin has no such
-  path yet);
+  the OpenCL kernel in this process, and by `mlvq serve` over HTTP (loopback), all with cosine
+  sampling (the service has no sampling route), and the kernel with importance sampling
+  ("kernel+is"). Shared memory is not measured (the plugin has no such path yet);
 - the sampling rate: rows per second of `sample` against `evaluate`, same material, same run,
   for the reference and for the kernel (whose sample draws directions and pdf with the
   reference and decodes the values on the device); the target is >= 50%;
@@ -154,6 +154,7 @@ def convergence(mi, files: dict[str, tuple[Path, str]], size: tuple[int, int],
         curves = {}
         for sampling in ("importance", "cosine"):
             s = scene(sampling, 1)
+            mi.render(s, spp=1, seed=99_999)  # warm: Dr.Jit's kernels, untimed
             total, spp, spent, curve = None, 0, 0.0, []
             passes = 0
             while spp < max_spp:
@@ -211,13 +212,16 @@ def run_mitsuba(resolutions, repeats: int, paths: list[str], device: str | None,
                        Column("frame_ms", "frame ms", ".0f"),
                        Column("mlvq_share", "in mlvq", ".0%")])
         table.note("\nthe sphere frame, 1 spp, direct light (path, max depth 2), default material")
+        # cosine sampling on every path, as the service offers only that: the rows then differ
+        # by transport alone; "kernel+is" adds importance sampling's cost on the kernel path
         specs = {}
         bsdf = {"type": "mlvq", "filename": str(default), "material": "default",
-                "uv_scale": 4.0}
+                "uv_scale": 4.0, "sampling": "cosine"}
         if "reference" in paths:
             specs["reference"] = {**bsdf, "backend": "numpy"}
         if "kernel" in paths and device is not None:
             specs["kernel"] = {**bsdf, "backend": "opencl"}
+            specs["kernel+is"] = {**bsdf, "backend": "opencl", "sampling": "importance"}
         server = None
         if "http" in paths:
             from mlvq.service.config import ServiceConfig

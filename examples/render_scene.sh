@@ -22,13 +22,7 @@ local_args=()
 # 2. A scene file. Material names come from the set; the first two are used.
 serve_args=()
 [ -n "$MATERIAL" ] && serve_args=(--material "$MATERIAL")
-"$MLVQ" serve "${serve_args[@]}" --port "$PORT" --grpc-port -1 &
-server=$!
-trap 'kill "$server" 2>/dev/null; wait "$server" 2>/dev/null || true' EXIT
-until curl -sf "http://127.0.0.1:$PORT/v2/health/ready" >/dev/null; do
-  kill -0 "$server" || { echo "mlvq serve did not start" >&2; exit 1; }
-  sleep 0.2
-done
+serve_until_ready "$PORT" "${serve_args[@]}"
 read -r A B < <(curl -s "http://127.0.0.1:$PORT/materials" | "$PY" -c \
   'import json,sys; m=[x["name"] for x in json.load(sys.stdin)["materials"]]; print(m[0], m[1 % len(m)])')
 

@@ -17,13 +17,7 @@ mkdir -p "$OUT"
 "$MLVQ" mitsuba "$SCENE" "${SIZE[@]}" -o "$OUT/importance.exr" --png "$OUT/importance.png"
 "$MLVQ" mitsuba "$SCENE" "${SIZE[@]}" -D sampling=cosine -o "$OUT/cosine.exr" --png "$OUT/cosine.png"
 
-"$MLVQ" serve --port "$PORT" --grpc-port -1 &   # the packaged default set, as sphere.xml uses
-server=$!
-trap 'kill "$server" 2>/dev/null; wait "$server" 2>/dev/null || true' EXIT
-until curl -sf "http://127.0.0.1:$PORT/v2/health/ready" >/dev/null; do
-  kill -0 "$server" || { echo "mlvq serve did not start" >&2; exit 1; }
-  sleep 0.2
-done
+serve_until_ready "$PORT"   # the packaged default set, as sphere.xml uses
 "$MLVQ" mitsuba "$SCENE" "${SIZE[@]}" -D sampling=cosine --url "http://127.0.0.1:$PORT" \
   -o "$OUT/service.exr" --png "$OUT/service.png"
 echo "wrote $OUT/importance.exr $OUT/cosine.exr $OUT/service.exr (and .png)" >&2
