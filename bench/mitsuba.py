@@ -281,6 +281,10 @@ def main_mitsuba(args) -> int:
     from mlvq.bench.report import write_json
     from mlvq.bench.scene import _resolution
     paths = [p for p in args.paths if p in MITSUBA_PATHS]
+    for p in args.paths:
+        if p not in MITSUBA_PATHS:
+            print(f"path {p}: not measured in Mitsuba (the plugin decodes in process or over "
+                  f"HTTP: {', '.join(MITSUBA_PATHS)})")
     device = None
     if "kernel" in paths or "http" in paths:
         from mlvq.errors import DeviceUnavailable

@@ -4,6 +4,7 @@ Mitsuba's `diffuse`, and one batch per call in the vectorized variant."""
 
 from __future__ import annotations
 
+import json
 import subprocess
 import sys
 from pathlib import Path
@@ -288,3 +289,25 @@ def test_mlvq_mitsuba_errors_are_one_line(tmp_path, capsys, argv, message):
                                           for a in argv]]) == 1
     err = capsys.readouterr().err.strip()
     assert err.startswith("mlvq mitsuba: error:") and message in err and "\n" not in err, err
+
+
+@needs_llvm
+@pytest.mark.slow
+def test_bench_scene_renderer_mitsuba_small(tmp_path, capsys):
+    out, png = tmp_path / "m.json", tmp_path / "m.png"
+    assert main(["bench", "scene", "--renderer", "mitsuba", "--resolutions", "32x18",
+                 "--repeats", "1", "--paths", "reference,kernel,http,shm",
+                 "--convergence-size", "16x9", "--reference-spp", "8", "--max-spp", "4",
+                 "--json", str(out), "--plot", str(png)]) == 0
+    text = capsys.readouterr().out
+    result = json.loads(out.read_text())
+    paths = {f["path"] for f in result["frames"]}
+    assert {"reference", "http"} <= paths and "shm" not in paths and "path shm: not measured" in text
+    for f in result["frames"]:
+        assert f["frame_ms"] > 0 and 0 < f["mlvq_share"] < 1
+    assert all(r["evaluate_Mps"] > 0 and r["sample_Mps"] > 0 for r in result["sampling"])
+    for name in ("default", "glossy"):
+        curves = result["convergence"][name]["curves"]
+        assert [p["spp"] for p in curves["cosine"]] == [1, 2, 4]
+        assert all(p["rmse"] > 0 for c in curves.values() for p in c)
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
