@@ -54,17 +54,20 @@ def test_pdf_integrates_to_one(spacing, quality):
     assert ev.pdf("first", rows, quality).sum() * cell == pytest.approx(1, abs=2e-3)
 
 
-@pytest.mark.parametrize("spacing", SPACINGS)
-def test_samples_follow_the_pdf(spacing):
+@pytest.mark.parametrize("spacing, quality, colour", [
+    ("angle", "standard", "ycbcr"), ("sine", "standard", "ycbcr"), ("angle", "full", "yuv"),
+    ("sine", "fast", "yuv"), ("angle", "half", "ycbcr")])
+def test_samples_follow_the_pdf(spacing, quality, colour):
     """A chi-square test of the samples against the pdf on (cos theta_i, phi_i) bins."""
-    ev = make_evaluator(random_material_set(1, grid=Grid(4, 5, 9, 9, spacing)), "numpy")
+    mset = random_material_set(1, grid=Grid(4, 5, 9, 9, spacing), color_model=colour)
+    ev = make_evaluator(mset, "numpy")
     n = 100_000
-    s = ev.sample("first", sample_rows(n))
+    s = ev.sample("first", sample_rows(n), quality)
     bins = (8, 16)
     hist, _, _ = np.histogram2d(np.cos(s.direction[:, 0]), np.mod(s.direction[:, 1], 2 * np.pi),
                                 bins=bins, range=[[0, 1], [0, 2 * np.pi]])
     rows, cell = light_grid(VIEW, 8 * 12, 16 * 12)
-    expected = (ev.pdf("first", rows).reshape(8, 12, 16, 12).sum((1, 3)) * cell * n)
+    expected = (ev.pdf("first", rows, quality).reshape(8, 12, 16, 12).sum((1, 3)) * cell * n)
     chi2 = ((hist - expected) ** 2 / expected).sum()
     assert expected.min() > 20
     assert chi2 < 128 + 5 * np.sqrt(2 * 128)  # dof 127: far beyond the 99.99th percentile
@@ -160,3 +163,22 @@ def test_a_black_view_samples_by_cosine():
     s = ev.sample("analytic", sample_rows(2000))
     np.testing.assert_allclose(s.pdf, np.cos(s.direction[:, 0]) / np.pi, rtol=1e-9)
     assert (s.value == 0).all()
+
+
+@pytest.mark.parametrize("theta_v", [0.0, np.float32(np.pi / 2), np.pi / 2 + 5e-7])
+def test_views_at_the_pole_and_grazing(theta_v):
+    ev = make_evaluator(random_material_set(2), "numpy")
+    s = ev.sample("first", sample_rows(2000, (0.1, 0.9, float(theta_v), 2.0)))
+    assert np.isfinite(s.pdf).all() and (s.pdf > 0).all()
+    assert (s.direction[:, 0] <= np.pi / 2).all() and np.isfinite(s.value).all()
+
+
+def test_auto_quality_samples_with_the_preset_it_picks():
+    ev = make_evaluator(random_material_set(2), "numpy")
+    rows = sample_rows(500)
+    s = ev.sample("first", rows, "auto", max_error=1.0)
+    coords = np.concatenate([rows[:, :2], s.direction, rows[:, 2:4]], 1)
+    picked = [q for q in ("standard", "full", "fast", "half")
+              if np.array_equal(ev.sample("first", rows, q).direction, s.direction)
+              and np.allclose(ev.evaluate("first", coords, q), s.value)]
+    assert picked
