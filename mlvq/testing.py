@@ -192,7 +192,8 @@ def frame_coords(n: int, seed: int = 0, tiles: float = 8.0, dtype=np.float32) ->
                      np.arccos(wv[:, 2]), np.arctan2(wv[:, 1], wv[:, 0])], 1).astype(dtype)
 
 
-def analytic_material_set(luminance, grid: Grid | None = None, name: str = "analytic") -> MaterialSet:
+def analytic_material_set(luminance, grid: Grid | None = None,
+                          name: str = "analytic") -> MaterialSet:
     """A grey, isotropic, uniform material whose luminance at the grid samples is
     `luminance(theta_v, alpha, beta)` (float64 arrays broadcast over [n_theta, n_alpha, n_beta]):
     each (theta_v, alpha) sample gets its own P1 row, so the decode interpolates the function
@@ -208,7 +209,8 @@ def analytic_material_set(luminance, grid: Grid | None = None, name: str = "anal
     one = np.ones((1, 1), np.float32)
     mset = MaterialSet(
         color_model="ycbcr", grid=grid,
-        p4_index=np.zeros((1, grid.n_phi), np.uint32), p4_scale=np.ones((1, grid.n_phi), np.float32),
+        p4_index=np.zeros((1, grid.n_phi), np.uint32),
+        p4_scale=np.ones((1, grid.n_phi), np.float32),
         p3_index=np.arange(nq, dtype=np.uint32)[None, :], p3_scale=np.ones((1, nq), np.float32),
         m=np.stack([np.arange(nq), np.zeros(nq)], axis=1).astype(np.uint32),
         p2_index=np.arange(nq * na, dtype=np.uint32).reshape(nq, na),
