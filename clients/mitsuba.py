@@ -43,7 +43,7 @@ import numpy as np  # noqa: E402
 
 from mlvq.errors import MLVQError  # noqa: E402
 from mlvq.kernels.parametrization import VECTORS  # noqa: E402
-from mlvq.kernels.sampling import cosine_direction  # noqa: E402
+from mlvq.kernels.sampling import Sample, cosine_direction  # noqa: E402
 
 PLUGIN = "mlvq"
 MIN_LLVM = (16,)  # older LLVM loads but cannot compile what Mitsuba's llvm variants emit
@@ -107,12 +107,12 @@ class LocalSource:
         return self.reference.pdf(material, coords, quality, VECTORS, max_error=max_error)
 
     def sample(self, material, rows, quality, max_error):
-        s = self.reference.sample(material, rows, quality, VECTORS, max_error=max_error)
         if self.values is self.reference:
-            return s
-        coords = np.concatenate([rows[:, :2], s.direction, rows[:, 2:5]], axis=1)
-        value = self.evaluate(material, coords, quality, max_error, np.isfinite(s.pdf))
-        return s._replace(value=value)
+            return self.reference.sample(material, rows, quality, VECTORS, max_error=max_error)
+        preset, coords, pdf = self.reference.sample_coords(material, rows, quality, VECTORS,
+                                                           max_error=max_error)
+        value = self.values.evaluate(material, coords, preset, VECTORS, mask=np.isfinite(pdf))
+        return Sample(coords[:, 2:5], value, pdf)
 
 
 class ServiceSource:

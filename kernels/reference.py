@@ -143,12 +143,21 @@ class ReferenceEvaluator:
         `kernels.sampling.SAMPLE_COLUMNS[layout]` (the texel, the view, xi1, xi2 in [0, 1)),
         with the value decoded there and the pdf per solid angle. Rows with NaN, a view below
         the horizon or xi outside [0, 1) are NaN."""
+        preset, coords, pdf = self.sample_coords(material, rows, quality, layout,
+                                                 max_error=max_error)
+        value = self.evaluate(material, coords, preset, layout)
+        light = coords[:, 2:4] if layout == pm.ANGLES else coords[:, 2:5]
+        return Sample(light, value, pdf)
+
+    def sample_coords(self, material: str, rows: np.ndarray, quality: str = "standard",
+                      layout: str = pm.ANGLES, *, max_error: float | None = None):
+        """`sample` without the value: (the preset used, the evaluate rows [N, 6 or 8] of the
+        drawn light directions, their pdf [N]), for a caller that decodes the values on
+        another evaluator (the kernel)."""
         preset, mset = self._codebooks(material, quality, max_error)
         coords, pdf = self._sampler.directions(mset, mset.materials[material], rows, preset,
                                                layout)
-        value = self.evaluate(material, coords, preset.name, layout)
-        light = coords[:, 2:4] if layout == pm.ANGLES else coords[:, 2:5]
-        return Sample(light, value, pdf)
+        return preset.name, coords, pdf
 
     def _decode(self, s: MaterialSet, mat, coords, preset, layout) -> np.ndarray:
         g, dt = s.grid, self.dtype

@@ -20,6 +20,7 @@ from mlvq.cli import main  # noqa: E402
 from mlvq.kernels import make_evaluator  # noqa: E402
 from mlvq.kernels.reference import ReferenceEvaluator  # noqa: E402
 from mlvq.materialset import Grid, MaterialSet, default_material_path  # noqa: E402
+from mlvq.service.testing import available_backend  # noqa: E402
 from mlvq.testing import analytic_material_set, random_material_set  # noqa: E402
 
 VECTORIZED = "llvm_ad_rgb"
@@ -156,10 +157,13 @@ def test_eval_is_the_library_value_in_mitsubas_frame(files, variant):
 
 
 @needs_llvm
-@pytest.mark.parametrize("sampling", ["importance", "cosine"])
-def test_sample_weight_is_eval_over_pdf_above_the_horizon(files, sampling):
+@pytest.mark.parametrize("sampling, backend", [("importance", "numpy"), ("cosine", "numpy"),
+                                               ("importance", "opencl")])
+def test_sample_weight_is_eval_over_pdf_above_the_horizon(files, sampling, backend):
+    if backend == "opencl" and available_backend() != "opencl":
+        pytest.skip("no OpenCL device answers here")
     mm.use_variant(VECTORIZED)
-    bsdf = mi.load_dict(local(files["sine"], sampling=sampling))
+    bsdf = mi.load_dict(local(files["sine"], sampling=sampling, backend=backend))
     n = 4000
     rng = np.random.default_rng(1)
     si = mi.SurfaceInteraction3f()
