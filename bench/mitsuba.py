@@ -13,13 +13,14 @@ Three measurements, each a table printed row by row, all in one JSON:
   for the reference and for the kernel (whose sample draws directions and pdf with the
   reference and decodes the values on the device); the target is >= 50%;
 - equal-time convergence: the scene path traced at max depth 4 under the point light and a
-  dim sky, on the packaged (encoder-made) material and a glossy lobe, with importance and with
-  cosine sampling; the RMSE against a high-spp image as spp doubles, against time, and how much
+  dim sky, and under a sky alone, on the packaged (encoder-made) material and a glossy lobe,
+  with importance and with cosine sampling; the RMSE against a high-spp image as spp doubles, against time, and how much
   sooner importance sampling reaches cosine's final RMSE (`--plot` draws it).
 """
 
 from __future__ import annotations
 
+import itertools
 import tempfile
 import time
 from pathlib import Path
@@ -34,6 +35,8 @@ from mlvq.testing import analytic_material_set, random_coords, to_vectors
 MITSUBA_PATHS = ("reference", "kernel", "http")
 SAMPLE_ROWS = 1 << 17
 GLOSSY = "glossy"
+# the convergence scenes' light: (the point light beside the camera, the constant sky's radiance)
+LIGHTINGS = {"point+sky": (True, 0.3), "sky": (False, 1.0)}
 
 
 def glossy_set() -> MaterialSet:
@@ -44,7 +47,7 @@ def glossy_set() -> MaterialSet:
 
 
 def scene_dict(mi, width: int, height: int, spp: int, bsdf: dict, depth: int,
-               sky: float = 0.0) -> dict:
+               sky: float = 0.0, point: bool = True) -> dict:
     d = camera_distance()
     t = mi.ScalarTransform4f()
     light = np.array([0.6, 0.8, d])
@@ -54,10 +57,11 @@ def scene_dict(mi, width: int, height: int, spp: int, bsdf: dict, depth: int,
                         "film": {"type": "hdrfilm", "width": width, "height": height,
                                  "rfilter": {"type": "box"}},
                         "sampler": {"type": "independent", "sample_count": spp}},
-             "ball": {"type": "sphere", "bsdf": bsdf},
-             "light": {"type": "point", "position": light.tolist(),
-                       "intensity": {"type": "rgb",
-                                     "value": float((np.linalg.norm(light) - 1) ** 2)}}}
+             "ball": {"type": "sphere", "bsdf": bsdf}}
+    if point:
+        scene["light"] = {"type": "point", "position": light.tolist(),
+                          "intensity": {"type": "rgb",
+                                        "value": float((np.linalg.norm(light) - 1) ** 2)}}
     if sky:
         scene["sky"] = {"type": "constant", "radiance": {"type": "rgb", "value": sky}}
     return scene
@@ -144,11 +148,12 @@ def rmse(a: np.ndarray, b: np.ndarray) -> float:
 def convergence(mi, files: dict[str, tuple[Path, str]], size: tuple[int, int],
                 reference_spp: int, max_spp: int, table: Table, out: dict) -> None:
     width, height = size
-    for name, (path, material) in files.items():
+    for (name, (path, material)), (lighting, (point, sky)) in itertools.product(
+            files.items(), LIGHTINGS.items()):
         def scene(sampling: str, spp: int):
             bsdf = {"type": "mlvq", "filename": str(path), "material": material,
                     "sampling": sampling, "uv_scale": 4.0}
-            return mi.load_dict(scene_dict(mi, width, height, spp, bsdf, 4, sky=0.3))
+            return mi.load_dict(scene_dict(mi, width, height, spp, bsdf, 4, sky, point))
         reference = np.asarray(mi.render(scene("importance", reference_spp), seed=10_000),
                                np.float64)
         curves = {}
@@ -165,13 +170,14 @@ def convergence(mi, files: dict[str, tuple[Path, str]], size: tuple[int, int],
                 passes += 1
                 total = image * n if total is None else total + image * n
                 spp += n
-                point = {"spp": spp, "seconds": spent, "rmse": rmse(total / spp, reference)}
-                curve.append(point)
-                table.add({"material": name, "sampling": sampling, **point})
+                step = {"spp": spp, "seconds": spent, "rmse": rmse(total / spp, reference)}
+                curve.append(step)
+                table.add({"material": name, "lighting": lighting, "sampling": sampling,
+                           **step})
             curves[sampling] = curve
         target = curves["cosine"][-1]
         reach = next((p for p in curves["importance"] if p["rmse"] <= target["rmse"]), None)
-        out[name] = {"curves": curves, "reference_spp": reference_spp,
+        out[f"{name}, {lighting}"] = {"curves": curves, "reference_spp": reference_spp,
                      "cosine_final": target,
                      "importance_reaches_it": reach,
                      "speedup": (target["seconds"] / reach["seconds"]) if reach else None}
@@ -182,12 +188,12 @@ def plot(result: dict, path: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     names = list(result["convergence"])
-    fig, axes = plt.subplots(1, len(names), figsize=(5 * len(names), 4), squeeze=False)
+    fig, axes = plt.subplots(1, len(names), figsize=(4.5 * len(names), 4), squeeze=False)
     for ax, name in zip(axes[0], names):
         for sampling, curve in result["convergence"][name]["curves"].items():
             ax.loglog([p["seconds"] for p in curve], [p["rmse"] for p in curve], "o-",
                       label=sampling)
-        ax.set(title=f"{name}: path traced, max depth 4", xlabel="seconds", ylabel="RMSE")
+        ax.set(title=f"{name}: path traced, depth 4", xlabel="seconds", ylabel="RMSE")
         ax.legend()
     fig.tight_layout()
     fig.savefig(path, dpi=100)
@@ -245,12 +251,14 @@ def run_mitsuba(resolutions, repeats: int, paths: list[str], device: str | None,
                    "layout (target: sample >= 50% of evaluate)")
         sampling_rows(default, "default", table, result["sampling"], device)
 
-        table = Table([Column("material", "material", "<8"), Column("sampling", "sampling", "<10"),
+        table = Table([Column("material", "material", "<8"), Column("lighting", "light", "<9"),
+                       Column("sampling", "sampling", "<10"),
                        Column("spp", "spp", "d"), Column("seconds", "seconds", ".1f"),
                        Column("rmse", "RMSE", ".5f")])
         w, h = convergence_size
-        table.note(f"\nequal-time convergence, {w}x{h}, path max depth 4, point light and sky; "
-                   f"RMSE against {reference_spp} spp of importance sampling")
+        table.note(f"\nequal-time convergence, {w}x{h}, path max depth 4, under the point light "
+                   f"and a sky, or the sky alone; RMSE against {reference_spp} spp of importance "
+                   "sampling")
         convergence(mi, {"default": (default, "default"), GLOSSY: (glossy, GLOSSY)},
                     convergence_size, reference_spp, max_spp, table, result["convergence"])
     for name, c in result["convergence"].items():

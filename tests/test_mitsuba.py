@@ -311,7 +311,8 @@ def test_bench_scene_renderer_mitsuba_small(tmp_path, capsys):
     for f in result["frames"]:
         assert f["frame_ms"] > 0 and 0 < f["mlvq_share"] < 1
     assert all(r["evaluate_Mps"] > 0 and r["sample_Mps"] > 0 for r in result["sampling"])
-    for name in ("default", "glossy"):
+    assert len(result["convergence"]) == 4
+    for name in ("default, point+sky", "glossy, sky"):
         curves = result["convergence"][name]["curves"]
         assert [p["spp"] for p in curves["cosine"]] == [1, 2, 4]
         assert all(p["rmse"] > 0 for c in curves.values() for p in c)
