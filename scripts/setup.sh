@@ -20,14 +20,18 @@ if command -v apt-get >/dev/null; then
   need=()
   have_opencl_icd || need+=(pocl-opencl-icd ocl-icd-libopencl1)
   "$PYTHON" -c 'import venv, ensurepip' 2>/dev/null || need+=(python3-venv)
-  if [ ! -e "$LLVM_LIB" ] && [ -z "${DRJIT_LIBLLVM_PATH:-}" ] && apt-cache show libllvm19 >/dev/null 2>&1; then
-    need+=(libllvm19)
-  fi
   if [ ${#need[@]} -gt 0 ]; then
     echo "setup: installing ${need[*]} with apt-get"
     (as_root apt-get update -qq && as_root env DEBIAN_FRONTEND=noninteractive \
       apt-get install -y -qq --no-install-recommends "${need[@]}" >/dev/null) \
-      || echo "setup: apt-get failed; falling back to PoCL from PyPI (and no LLVM 19 for Mitsuba)"
+      || echo "setup: apt-get failed; falling back to PoCL from PyPI"
+  fi
+  # on its own: a distribution without libllvm19 still gets PoCL above
+  if [ ! -e "$LLVM_LIB" ] && [ -z "${DRJIT_LIBLLVM_PATH:-}" ]; then
+    echo "setup: installing libllvm19 with apt-get (for Mitsuba's llvm_ad_rgb)"
+    (as_root apt-get update -qq && as_root env DEBIAN_FRONTEND=noninteractive \
+      apt-get install -y -qq --no-install-recommends libllvm19 >/dev/null) \
+      || echo "setup: apt-get could not install libllvm19"
   fi
 fi
 
