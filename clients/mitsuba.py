@@ -95,6 +95,7 @@ class LocalSource:
         self.reference = make_evaluator(self.mset, "numpy")
         self.values = self.reference if backend == "numpy" else make_evaluator(self.mset, backend)
         self.where = path
+        self.description = f"{path} ({backend})"
 
     def materials(self) -> list[str]:
         return list(self.mset.materials)
@@ -122,7 +123,7 @@ class ServiceSource:
     def __init__(self, urls: list[str]):
         from mlvq.clients.client import Client
         self.client = Client(urls)
-        self.where = ",".join(urls)
+        self.where = self.description = ",".join(urls)
 
     def materials(self) -> list[str]:
         return [m["name"] for m in self.client.materials()]
@@ -253,7 +254,7 @@ def make_bsdf_class(urls: list[str] | None = None):
             pass  # no differentiable parameters
 
         def to_string(self):
-            return (f"MLVQBSDF[source={self.source.where!r}, material={self.material!r}, "
+            return (f"MLVQBSDF[source={self.source.description!r}, material={self.material!r}, "
                     f"quality={self.quality!r}, uv_scale={self.uv_scale}, "
                     f"sampling={self.sampling!r}]")
 

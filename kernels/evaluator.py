@@ -1,5 +1,7 @@
 """The one evaluator interface: what every backend (the OpenCL kernel, the NumPy reference)
-offers, and all that the service, the renderer and the benchmarks may call on one."""
+offers, and all that the service, the renderer and the benchmarks may call on one. The NumPy
+reference also samples light directions (`sample`, `pdf`, `evaluate_pdf`, `sample_coords`:
+kernels/sampling.py); the kernel has no sampler yet."""
 
 from __future__ import annotations
 
