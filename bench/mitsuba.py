@@ -28,7 +28,7 @@ from pathlib import Path
 import numpy as np
 
 from mlvq.bench.report import Column, Table
-from mlvq.bench.scene import FOV_DEG, camera_distance
+from mlvq.clients.scene import FOV_DEG, camera_distance
 from mlvq.materialset import Grid, MaterialSet, default_material_path
 from mlvq.testing import analytic_material_set, random_coords, to_vectors
 
