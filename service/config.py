@@ -28,6 +28,7 @@ class ServiceConfig:
     max_inflight_bytes: int = 0
     max_queue: int = 256
     batch_rows: int = 1 << 21
+    slice_rows: int = 1 << 17
     batch_wait_ms: float = 0.5
     device_memory_bytes: int = 2048 * MIB
     model_repository: str | None = None
@@ -86,6 +87,8 @@ HELP: dict[str, str] = {
                           "container's memory",
     "max_queue": "requests waiting for the device; beyond it 503 with Retry-After",
     "batch_rows": "coordinate budget of one merged kernel dispatch",
+    "slice_rows": "rows of one request decoded in one dispatch: a bigger request is decoded in "
+                  "slices, and a small one waits behind at most one slice of another's",
     "batch_wait_ms": "how long the device worker waits for more requests to merge",
     "device_memory_bytes": "device-memory budget for resident material sets (LRU eviction)",
     "model_repository": "folder of NAME.mlvq files the repository API can load by name",
@@ -111,7 +114,17 @@ def env_name(name: str) -> str:
     return "MLVQ_" + name.upper()
 
 
+def rows(raw: str) -> int:
+    """A row count of at least 1 (argparse type)."""
+    value = int(raw)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"{value} is not a row count (at least 1)")
+    return value
+
+
 def _convert(kind: Any, raw: str) -> Any:
+    if kind is rows:
+        return rows(raw)
     if kind in (int, "int"):
         return int(raw)
     if kind in (float, "float"):
@@ -173,10 +186,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         kind = {int: int, float: float, bool: bool}.get(type(default), str)
         if f.name == "device":
             kind = str
+        if f.name in ("batch_rows", "slice_rows"):
+            kind = rows
         if env in os.environ:
             try:
                 default = _convert(kind, os.environ[env])
-            except ValueError as exc:
+            except (ValueError, argparse.ArgumentTypeError) as exc:
                 parser.error(f"{env}: {exc}")
         if kind is bool:
             parser.add_argument(flag, dest=f.name, action=argparse.BooleanOptionalAction,

@@ -60,6 +60,20 @@ class Reference:
         np.testing.assert_allclose(got, want, rtol=RTOL, atol=ATOL)
 
 
+class Intercepted:
+    """An evaluator whose `evaluate` calls go through `through(inner, *args, **kw)` (a test's
+    way to record or alter them); everything else is the inner evaluator's."""
+
+    def __init__(self, inner, through):
+        self.inner, self.through = inner, through
+
+    def __getattr__(self, name):
+        return getattr(self.inner, name)
+
+    def evaluate(self, *args, **kw):
+        return self.through(self.inner, *args, **kw)
+
+
 def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))

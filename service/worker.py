@@ -1,6 +1,6 @@
 """The one thread that owns the device: it uploads material sets (evaluators) under the memory
-budget, merges queued requests of the same key into one dispatch, and scatters the answers.
-Nothing else calls into the device."""
+budget, dispatches queued requests in the scheduler's order (scheduler.py: slices of big
+requests, merged small ones), and scatters the answers. Nothing else calls into the device."""
 
 from __future__ import annotations
 
@@ -22,12 +22,9 @@ from mlvq.materialset import MaterialSet
 from mlvq.service.config import ServiceConfig
 from mlvq.service.errors import BadRequest, Internal, NotFound, ServiceError, Unavailable
 from mlvq.service.metrics import Metrics, ModelStats
+from mlvq.service.scheduler import Part, Scheduler
 
 logger = logging.getLogger(__name__)
-
-# A request of this many rows goes to the device alone: its launch is amortized already, and
-# merging it would copy its rows into the merged batch (7 ms a 1920x1080 frame sent in chunks).
-ALONE_ROWS = 1 << 16
 
 
 @dataclass(eq=False)
@@ -64,6 +61,9 @@ class Job:
     out: np.ndarray | None = None   # where the answer goes (a shared-memory region), if given
     queued_at: float = field(default_factory=time.perf_counter)
     cancelled: bool = False
+    done_rows: int = 0              # rows decoded by earlier slices
+    answer: np.ndarray | None = None  # float32 [rows, 3] once a first slice is decoded
+    has_nan: bool = False           # a decoded row answered NaN
 
     @property
     def key(self) -> tuple:
@@ -95,7 +95,7 @@ class DeviceWorker:
         self.metrics = metrics
         self.stats = stats
         self.device: Any = None
-        self._jobs: collections.deque[Job] = collections.deque()
+        self._jobs = Scheduler(config.slice_rows, config.batch_rows)
         self._controls: collections.deque[Callable[[], None]] = collections.deque()
         self._cond = threading.Condition()
         self._stopping = False
@@ -116,7 +116,7 @@ class DeviceWorker:
             if len(self._jobs) >= self.config.max_queue:
                 raise Unavailable(f"the device queue is full ({self.config.max_queue} requests "
                                   "waiting); retry later", self.config.retry_after_s)
-            self._jobs.append(job)
+            self._jobs.add(job)
             self.metrics.queue_depth.set(len(self._jobs))
             self._cond.notify()
 
@@ -165,10 +165,8 @@ class DeviceWorker:
                     self._dispatch(batch)
                 except Exception:  # the thread must outlive any bug, or every request hangs
                     logger.exception("dispatch of %d requests failed", len(batch))
-                    for job in batch:  # answered ones ignore this
-                        job.deliver(Internal("the device worker failed on this request"),
-                                    error=True)
-                batch = job = None
+                    self._fail(batch)
+                batch = None
             elif self._stopping:
                 break
         for lset in list(self._resident):
@@ -181,57 +179,67 @@ class DeviceWorker:
         except Exception:
             logger.exception("device control task failed")
 
-    def _take_batch(self) -> list[Job]:
-        """The oldest job plus every queued job with the same key and under ALONE_ROWS rows,
-        until the batch has ALONE_ROWS rows or the row budget would be passed; waits up to
-        batch_wait_ms for more to arrive."""
-        budget, wait = self.config.batch_rows, self.config.batch_wait_ms / 1000
+    def _take_batch(self) -> list[Part]:
+        """The scheduler's next dispatch; one of small requests waits up to batch_wait_ms for
+        more of its key to merge. Parts of requests whose client went away are dropped."""
+        wait = self.config.batch_wait_ms / 1000
         with self._cond:
-            if not self._jobs:
-                return []
-            head = self._jobs.popleft()
-            batch, rows = [head], head.rows
-            deadline = time.perf_counter() + wait
-            while rows < min(budget, ALONE_ROWS):
-                keep: collections.deque[Job] = collections.deque()
-                for job in self._jobs:
-                    if job.key == head.key and job.rows < ALONE_ROWS and rows + job.rows <= budget:
-                        batch.append(job)
-                        rows += job.rows
-                    else:
-                        keep.append(job)
-                self._jobs = keep
-                left = deadline - time.perf_counter()
-                if left <= 0 or self._stopping or self._controls:
-                    break
-                self._cond.wait(left)
+            parts = self._jobs.next()
+            if parts and self._jobs.mergeable(parts[0].job):
+                deadline = time.perf_counter() + wait
+                while sum(p.rows for p in parts) < self._jobs.merge_rows:
+                    left = deadline - time.perf_counter()
+                    if left <= 0 or self._stopping or self._controls:
+                        break
+                    self._cond.wait(left)
+                    self._jobs.merge(parts)
             self.metrics.queue_depth.set(len(self._jobs))
-        live = [j for j in batch if not (j.cancelled or j.future.done())]
-        if len(live) < len(batch):
-            self.metrics.dropped.inc(len(batch) - len(live))
+        live = [p for p in parts if not (p.job.cancelled or p.job.future.done())]
+        if len(live) < len(parts):
+            self.metrics.dropped.inc(len(parts) - len(live))
         return live
 
+    def _fail(self, batch: list[Part]) -> None:
+        """Answer every request of a dispatch that failed outside the evaluate call (answered
+        ones ignore it) and take their rest off the queue."""
+        with self._cond:
+            for part in batch:
+                if part.job in self._jobs:
+                    self._jobs.remove(part.job)
+        for part in batch:
+            part.job.deliver(Internal("the device worker failed on this request"), error=True)
+
     # -- device thread: one dispatch ----------------------------------------------------------
-    def _dispatch(self, batch: list[Job]) -> None:
+    def _dispatch(self, batch: list[Part]) -> None:
         """Resident evaluator, the preset ("auto" resolved on the set's calibration), one
-        evaluate call for the merged rows, answers, metrics."""
-        ev = self._resident_or_fail(batch)
+        evaluate call for the parts' rows, answers (or the request back in the queue for its
+        next slice), metrics."""
+        jobs = [p.job for p in batch]
+        ev = self._resident_or_fail(jobs)
         if ev is None:
             return
-        quality = self._preset_or_fail(batch)
+        quality = self._preset_or_fail(jobs)
         if quality is None:
             return
         head = batch[0]
-        coords = head.coords if len(batch) == 1 else np.concatenate([j.coords for j in batch])
+        if len(batch) == 1:  # decoded where its answer goes, without a copy
+            rows = slice(head.start, head.stop)
+            coords, out = head.job.coords[rows], _answer(head.job)[rows]
+        else:
+            coords, out = np.concatenate([p.job.coords[p.start:p.stop] for p in batch]), None
         start = time.perf_counter()
-        rgb = self._evaluate_or_fail(ev, batch, coords, quality,
-                                     head.out if len(batch) == 1 else None)
+        rgb = self._evaluate_or_fail(ev, batch, coords, quality, out)
         if rgb is None:
             return
         done = time.perf_counter()
-        head.lset.resident_bytes = ev.resident_bytes  # a compact layout uploads on first use
+        head.job.lset.resident_bytes = ev.resident_bytes  # a compact layout uploads on first use
         self._update_gauges()
-        _scatter(batch, rgb, quality)
+        finished = _scatter(batch, rgb, quality)
+        with self._cond:
+            self._jobs.observe(len(coords), done - start)
+            for part in batch:
+                if part.job not in finished:
+                    self._jobs.requeue(part.job)
         self._record(batch, len(coords), start, done)
 
     def _preset_or_fail(self, batch: list[Job]) -> str | None:
@@ -261,12 +269,12 @@ class DeviceWorker:
             job.deliver(error, error=True)
         return None
 
-    def _evaluate_or_fail(self, ev: Evaluator, batch: list[Job], coords: np.ndarray,
+    def _evaluate_or_fail(self, ev: Evaluator, batch: list[Part], coords: np.ndarray,
                           quality: str, out: np.ndarray | None) -> np.ndarray | None:
-        """float32 [N, 3] for the merged rows (in `out` when given); on failure the batch is
-        answered (one request's trouble must not fail the others: they are retried one by one)
-        and None returned."""
-        head = batch[0]
+        """float32 [N, 3] for the parts' rows (in `out` when given); on failure the parts'
+        requests are answered (one request's trouble must not fail the others: they are
+        retried one by one) and None returned."""
+        head = batch[0].job
         try:
             rgb = np.asarray(ev.evaluate(head.material, coords, quality, head.layout, out=out))
             if rgb.shape != (len(coords), 3):  # scattering it would answer others wrongly
@@ -274,27 +282,28 @@ class DeviceWorker:
                                    f"{len(coords)} rows")
             return rgb if rgb.dtype == np.float32 else rgb.astype(np.float32)
         except InvalidInput as exc:  # the set cannot serve this quality (e.g. too big for half)
-            for job in batch:
-                job.deliver(BadRequest(str(exc)), error=True)
+            for part in batch:
+                part.job.deliver(BadRequest(str(exc)), error=True)
         except Exception:
             if len(batch) > 1:
-                for job in batch:
-                    self._dispatch([job])
+                for part in batch:
+                    self._dispatch([part])
                 return None
             logger.exception("evaluate failed for material %s (%d rows)", head.material,
                              len(coords))
-            head.deliver(Internal(f"the device failed to evaluate {len(coords)} rows of "
+            head.deliver(Internal(f"the device failed to evaluate {head.rows} rows of "
                                   f"{head.material!r}"), error=True)
         return None
 
-    def _record(self, batch: list[Job], rows: int, start: float, done: float) -> None:
-        m, material = self.metrics, batch[0].material
+    def _record(self, batch: list[Part], rows: int, start: float, done: float) -> None:
+        m, material = self.metrics, batch[0].job.material
         m.rows.labels(material, "1").inc(rows)
         m.dispatches.labels(material, "1").inc()
         m.rows_per_dispatch.observe(rows)
         m.requests_per_dispatch.observe(len(batch))
         m.compute_seconds.labels(material, "1").observe(done - start)
-        queue_s = [start - j.queued_at for j in batch]
+        # a request's queue time ends with its first slice
+        queue_s = [start - p.job.queued_at for p in batch if p.start == 0]
         for q in queue_s:
             m.queue_seconds.labels(material, "1").observe(q)
         self.stats(material).dispatched(rows, queue_s, done - start)
@@ -364,14 +373,30 @@ class DeviceWorker:
         self.metrics.resident_sets.set(len(self._resident))
 
 
-def _scatter(batch: list[Job], rgb: np.ndarray, quality: str) -> None:
-    """Each job its rows (copied into its `out` unless decoded there), the preset, and whether
-    any row came back NaN (an invalid input row, for the core to name)."""
-    offset = 0
-    for job in batch:
-        part = rgb[offset:offset + job.rows]
-        if job.out is not None and part is not job.out:
-            job.out[...] = part
-            part = job.out
-        job.deliver((part, quality, bool(np.isnan(part).any())))
-        offset += job.rows
+def _answer(job: Job) -> np.ndarray:
+    """The request's float32 [rows, 3] answer: its `out`, or allocated on its first slice."""
+    if job.answer is None:
+        job.answer = job.out if job.out is not None else np.empty((job.rows, 3), np.float32)
+    return job.answer
+
+
+def _scatter(batch: list[Part], rgb: np.ndarray, quality: str) -> set[Job]:
+    """Each part its rows (a view of `rgb` for a whole request with no `out`, else copied into
+    its answer unless decoded there), whether any came back NaN (an invalid input row, for the
+    core to name); the requests whose last rows these were are answered and returned."""
+    offset, finished = 0, set()
+    for part in batch:
+        job, rows = part.job, rgb[offset:offset + part.rows]
+        offset += part.rows
+        if job.answer is None and job.out is None and part.rows == job.rows:
+            job.answer = rows
+        else:
+            target = _answer(job)[part.start:part.stop]
+            if not np.may_share_memory(rows, target):
+                target[...] = rows
+        job.has_nan = job.has_nan or bool(np.isnan(rows).any())
+        job.done_rows = part.stop
+        if job.done_rows == job.rows:
+            job.deliver((job.answer, quality, job.has_nan))
+            finished.add(job)
+    return finished

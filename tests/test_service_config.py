@@ -28,3 +28,16 @@ def test_materials_and_port_from_the_environment(monkeypatch):
     config = from_args(parse([]))
     assert config.materials == ["x.mlvq", "y.mlvq"] and config.port == 9123
     assert from_args(parse(["--material", "z.mlvq"])).materials == ["z.mlvq"]  # a flag wins
+
+
+@pytest.mark.parametrize("value", ["0", "-5"])
+def test_a_slice_of_no_rows_is_refused_in_one_line(value, monkeypatch, capsys):
+    with pytest.raises(SystemExit):
+        parse(["--slice-rows", value])
+    assert f"--slice-rows: {int(value)} is not a row count" in capsys.readouterr().err
+    monkeypatch.setenv("MLVQ_SLICE_ROWS", value)
+    with pytest.raises(SystemExit):
+        parse([])
+    assert f"MLVQ_SLICE_ROWS: {int(value)} is not a row count" in capsys.readouterr().err
+    monkeypatch.delenv("MLVQ_SLICE_ROWS")
+    assert from_args(parse(["--slice-rows", "4096"])).slice_rows == 4096

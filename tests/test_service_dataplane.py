@@ -20,7 +20,7 @@ from mlvq.service.core import Core
 from mlvq.service.errors import BadRequest, Unavailable
 from mlvq.service.probe import probe_set
 from mlvq.service.server import ServerThread
-from mlvq.service.testing import Reference, available_backend, write_material_set
+from mlvq.service.testing import Intercepted, Reference, available_backend, write_material_set
 from mlvq.testing import random_coords, random_material_set
 
 
@@ -154,18 +154,9 @@ def test_ready_means_the_probe_evaluated_correctly(tmp_path):
     async def ready_after_start(wrong: bool) -> bool:
         core = Core(ServiceConfig(materials=[str(path)], backend="numpy"))
         make = core.worker.new_evaluator
-
-        class Wrong:
-            def __init__(self, inner):
-                self.inner = inner
-
-            def __getattr__(self, name):
-                return getattr(self.inner, name)
-
-            def evaluate(self, *args, **kw):
-                return self.inner.evaluate(*args, **kw) * 1.01
         if wrong:
-            core.worker.new_evaluator = lambda mset: Wrong(make(mset))
+            core.worker.new_evaluator = lambda mset: Intercepted(
+                make(mset), lambda inner, *args, **kw: inner.evaluate(*args, **kw) * 1.01)
         core.start()
         try:
             probed = threading.Event()
