@@ -4,6 +4,10 @@ the same run (in this process, before the server starts, so the two never share 
 
     mlvq bench service [--backend opencl] [--batches 1000,1e4,...] [--clients 1,4,32]
                        [--seconds 2] [--json PATH]
+    mlvq bench service --mixed [--mixed-slices 131072,unsliced] [--seconds 10]
+
+`--mixed` runs the render farm's mixed load instead (bench/mixed_load.py): frames back to back
+and small requests every 50 ms, with the server's --slice-rows at each of --mixed-slices.
 """
 
 from __future__ import annotations
@@ -23,6 +27,7 @@ from typing import Callable
 
 import numpy as np
 
+from mlvq.bench.mixed_load import FRAME_ROWS, ROUNDS, UNSLICED, post_rows, run_mixed
 from mlvq.bench.report import Column, Table
 from mlvq.cli import add_command
 from mlvq.kernels import make_evaluator
@@ -123,14 +128,10 @@ def run_cell(port: int, material: str, rows: int, clients: int, seconds: float) 
         conn = http.client.HTTPConnection("127.0.0.1", port, timeout=600)
 
         def one() -> bool:
-            conn.request("POST", path, body=body,
-                         headers={"Content-Type": "application/octet-stream"})
-            response = conn.getresponse()
-            data = response.read()
-            if response.status != 200 or len(data) != rows * 12:
-                errors.append(f"HTTP {response.status}: {data[:200]!r}")
-                return False
-            return True
+            error = post_rows(conn, path, body, rows)
+            if error is not None:
+                errors.append(error)
+            return error is None
         warm = one()  # connection set up and buffers sized before the clock starts
         start_gate.wait()
         end = time.perf_counter() + seconds
@@ -196,6 +197,8 @@ COLUMNS = (
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.mixed:
+        return mixed(args)
     batches, client_counts = _ints(args.batches), _ints(args.clients)
     with tempfile.TemporaryDirectory() as tmp:
         material_path, material = bench_material(args.material, Path(tmp))
@@ -237,6 +240,23 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
+def mixed(args: argparse.Namespace) -> int:
+    slices = [UNSLICED if v.strip() == "unsliced" else int(float(v))
+              for v in args.mixed_slices.split(",") if v.strip()]
+    with tempfile.TemporaryDirectory() as tmp:
+        material_path, material = bench_material(args.material, Path(tmp))
+        material = args.material_name or material
+        rows = run_mixed(material_path, material, args.backend, args.device,
+                         args.serve_arg or [], slices, args.seconds, args.frame_rows,
+                         args.mixed_rounds)
+    if args.json:
+        Path(args.json).write_text(json.dumps({
+            "backend": args.backend, "material": material, "cpu_count": os.cpu_count(),
+            "seconds": args.seconds, "mixed": rows}, indent=1))
+        print(f"wrote {args.json}")
+    return 0
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--material", help=".mlvq file (default: the packaged default, else a "
                                            "random 8 MB set)")
@@ -245,7 +265,18 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--batches", default=DEFAULT_BATCHES, help="rows per request, comma-separated")
     parser.add_argument("--clients", default=DEFAULT_CLIENTS,
                         help="concurrent clients, comma-separated")
-    parser.add_argument("--seconds", type=float, default=2.0, help="duration of each cell")
+    parser.add_argument("--seconds", type=float, default=2.0,
+                        help="duration of each cell (with --mixed: of each phase)")
+    parser.add_argument("--mixed", action="store_true",
+                        help="the mixed load (frames and small requests) instead of the grid")
+    parser.add_argument("--mixed-slices", default="131072,unsliced",
+                        help="the server's --slice-rows values the mixed load runs at, "
+                             "comma-separated ('unsliced': one dispatch a request)")
+    parser.add_argument("--mixed-rounds", type=int, default=ROUNDS,
+                        help="turns of frames alone and mixed (the rates' median is shown)")
+    parser.add_argument("--frame-rows", type=int, default=FRAME_ROWS,
+                        help="rows of one frame of the mixed load (default: bench scene's "
+                             "1920x1080 sphere)")
     parser.add_argument("--chunk-rows", type=int, default=1 << 18,
                         help="chunk size of the pipelined-client run")
 

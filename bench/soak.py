@@ -4,6 +4,9 @@ as raw float32, .npy, JSON and v2 binary bodies, with malformed requests mixed i
 its 4xx and disturb nobody). Every 200 is compared with the float64 reference; the server's RSS
 is sampled every second and printed at the start, the peak and the end. After warm-up it must be
 flat: the baseline is the RSS when warm-up ends, and the throughput of the first interval.
+Latency percentiles are given for all answers and, apart, for small requests (up to 1 000 rows,
+a renderer's preview tiles) and big ones (10 000 rows and more), which a fair device queue
+keeps apart.
 
     mlvq bench soak [--seconds 600] [--clients 32] [--backend opencl] [--json PATH]
 
@@ -39,6 +42,7 @@ SIZES = (1, 10, 100, 1_000, 10_000, 100_000)
 WEIGHTS = (3, 3, 3, 3, 2, 1)  # small requests are the common case; big ones come too
 BODIES = ("octets", "npy", "json", "v2")
 BAD_SHARE = 0.05
+SMALL_ROWS = 1_000  # requests up to this size are small, the rest big, in the p99 columns
 
 
 @dataclass
@@ -51,7 +55,7 @@ class Tally:
     refused_as_expected: int = 0
     lost: list[str] = field(default_factory=list)
     wrong: list[str] = field(default_factory=list)
-    latencies: list[float] = field(default_factory=list)
+    latencies: list[tuple[int, float]] = field(default_factory=list)  # (rows, seconds)
 
 
 def coordinate_pool(mset: MaterialSet, material: str) -> list[tuple[np.ndarray, np.ndarray, dict]]:
@@ -155,7 +159,7 @@ def client(port: int, material: str, pool: list, bad: list, tally: Tally, stop: 
             else:
                 tally.ok += 1
                 tally.rows += len(x)
-                tally.latencies.append(took)
+                tally.latencies.append((len(x), took))
     conn.close()
 
 
@@ -167,8 +171,20 @@ def _drain(stream, count: list[int]) -> None:
 COLUMNS = (Column("elapsed_s", "elapsed s", ".0f"), Column("requests", "answers", ",d"),
            Column("refused", "4xx as due", ",d"), Column("rows_per_s", "M rows/s", ".3f"),
            Column("p50_ms", "p50 ms", ".1f"), Column("p99_ms", "p99 ms", ".1f"),
+           Column("p99_small_ms", "p99 small ms", ".1f"), Column("p99_big_ms", "p99 big ms", ".1f"),
            Column("rss_mb", "RSS MB", ".0f"), Column("lost", "lost", "d"),
            Column("wrong", "wrong", "d"))
+
+
+def percentiles(latencies: list[tuple[int, float]]) -> dict[str, float | None]:
+    """p50 and p99 in ms of all answers, and p99 of the small and of the big ones apart."""
+    lat = np.array(latencies, dtype=np.float64).reshape(-1, 2)
+    small = lat[:, 0] <= SMALL_ROWS
+
+    def ms(seconds: np.ndarray, q: float) -> float | None:
+        return 1e3 * float(np.percentile(seconds, q)) if seconds.size else None
+    return {"p50_ms": ms(lat[:, 1], 50), "p99_ms": ms(lat[:, 1], 99),
+            "p99_small_ms": ms(lat[small, 1], 99), "p99_big_ms": ms(lat[~small, 1], 99)}
 
 
 def run(args: argparse.Namespace) -> int:
@@ -221,16 +237,14 @@ def soak(server: Server, material: str, pool: list, args: argparse.Namespace) ->
             next_report += args.report_s
             with tally.lock:
                 ok, rows, refused = tally.ok, tally.rows, tally.refused_as_expected
-                lat = np.array(tally.latencies[last[3]:])
+                lat = tally.latencies[last[3]:]
                 lost, wrong = len(tally.lost), len(tally.wrong)
             row = {"elapsed_s": elapsed, "requests": ok, "refused": refused,
                    "rows_per_s": (rows - last[2]) / max(elapsed - last[0], 1e-9) / 1e6,
-                   "p50_ms": 1e3 * float(np.percentile(lat, 50)) if lat.size else None,
-                   "p99_ms": 1e3 * float(np.percentile(lat, 99)) if lat.size else None,
-                   "rss_mb": samples[-1][1] / 2**20, "lost": lost, "wrong": wrong}
+                   **percentiles(lat), "rss_mb": samples[-1][1] / 2**20, "lost": lost, "wrong": wrong}
             intervals.append(row)
             table.add(row)
-            last = (elapsed, ok, rows, last[3] + lat.size)
+            last = (elapsed, ok, rows, last[3] + len(lat))
     stop.set()
     for t in threads:
         t.join(120)
@@ -240,15 +254,13 @@ def soak(server: Server, material: str, pool: list, args: argparse.Namespace) ->
     slope = float(np.polyfit(after[:, 0], after[:, 1], 1)[0]) * 60 if len(after) > 2 else 0.0
     growth = int(rss[-1]) - rss_warm
     flat = growth <= args.max_growth_mb * 2**20
-    lat = np.array(tally.latencies)
     result = {
         "seconds": args.seconds, "clients": args.clients, "sizes": SIZES, "bodies": BODIES,
         "answers_ok": tally.ok, "rows": tally.rows, "refused_as_expected": tally.refused_as_expected,
         "lost": len(tally.lost), "wrong": len(tally.wrong),
         "lost_examples": tally.lost[:5], "wrong_examples": tally.wrong[:5],
-        "rows_per_s": tally.rows / args.seconds,
-        "p50_ms": 1e3 * float(np.percentile(lat, 50)) if lat.size else None,
-        "p99_ms": 1e3 * float(np.percentile(lat, 99)) if lat.size else None,
+        "rows_per_s": tally.rows / args.seconds, "small_rows": SMALL_ROWS,
+        **percentiles(tally.latencies),
         "first_interval_rows_per_s": intervals[0]["rows_per_s"] * 1e6 if intervals else None,
         "last_interval_rows_per_s": intervals[-1]["rows_per_s"] * 1e6 if intervals else None,
         "rss_start_bytes": rss_start, "rss_peak_bytes": int(rss.max()),

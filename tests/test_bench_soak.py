@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import json
 
+import pytest
+
 from mlvq.cli import main
 
 
@@ -19,5 +21,17 @@ def test_soak_smoke(tmp_path, capsys):
     assert result["rss_start_bytes"] <= result["rss_peak_bytes"]
     assert result["rss_end_bytes"] <= result["rss_peak_bytes"]
     assert len(result["intervals"]) >= 2
+    # small and big requests (both sizes are sent within seconds) have their own p99
+    assert result["p99_small_ms"] is not None and result["p99_big_ms"] is not None
+    assert all("p99_small_ms" in row and "p99_big_ms" in row for row in result["intervals"])
     text = capsys.readouterr().out
     assert "RSS start" in text and "answers checked against the float64 reference" in text
+    assert "p99 small ms" in text and "p99 big ms" in text
+
+
+def test_percentiles_split_small_from_big():
+    from mlvq.bench.soak import SMALL_ROWS, percentiles
+    lat = [(1, 0.001)] * 99 + [(SMALL_ROWS, 0.002)] + [(SMALL_ROWS + 1, 1.0)] * 10
+    got = percentiles(lat)
+    assert got["p99_small_ms"] == pytest.approx(1.01) and got["p99_big_ms"] == 1000.0
+    assert percentiles([])["p99_ms"] is None and percentiles(lat[:5])["p99_big_ms"] is None
