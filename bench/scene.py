@@ -46,6 +46,7 @@ from typing import Any, Callable
 import numpy as np
 
 from mlvq.bench.kernel import BONN_GRID
+from mlvq.bench import stages
 from mlvq.bench.report import Column, Table, write_json
 from mlvq.clients.render import build_coords, to_local, trace
 from mlvq.cli import add_command
@@ -64,6 +65,7 @@ FOV_DEG = 40.0
 DEFAULT_TILING = 512       # texels across the main frames' texture footprint
 TILINGS = (512, 1024, 2048, 4096, 8192)
 PATHS = ("reference", "kernel", "library", "http", "grpc", "shm")
+REMOTE_PATHS = ("http", "grpc", "shm")
 # materials by name: the packaged default, and a random set of 12 MiB of codebooks with 256^2
 # texels on the Bonn grid (what `bench kernel` measures), standing in for the paper's Wool
 BIG_MATERIAL = "12mib"
@@ -413,6 +415,9 @@ def _measure(local: Local, remote: Remote | None, label: str, material: str, fra
             calls[q, path] = lambda call=call, q=q: call(material, frame, q, layout)
     for (q, path), path_ms in median_ms(calls, repeats).items():
         ms[q][path] = path_ms
+    # one more call per server path, alone in flight, for the server's stage timers
+    frame_stages = {q: {path: stages.measure(remote.url, fn) for (q2, path), fn in calls.items()
+                        if q2 == q and path in REMOTE_PATHS} for q in presets}
     out = []
     for q in presets:
         ms[q]["kernel"] = 1e3 * float(np.median(kernel_s[q][1:]))  # the warm-up's left out
@@ -425,7 +430,7 @@ def _measure(local: Local, remote: Remote | None, label: str, material: str, fra
                     "server_decoded_with": server_quality.get(q), "tiling": frame.tiling,
                     "ms": ms[q],
                     "kernel_Meval_per_s": frame.evaluations / ms[q]["kernel"] / 1e3, **errors,
-                    "notes": notes[q]})
+                    "stages": frame_stages[q], "notes": notes[q]})
     return out
 
 
@@ -442,6 +447,7 @@ def run(materials: list[str], resolutions: list[tuple[int, int]], presets: list[
     table.note(f"machine: {machine_name()}")
     table.note(f"device: {device.name}; {layout} layout; medians of {repeats} runs "
                f"({reference_repeats} for the reference)")
+    rates = stages.copy_rates()
     print_counts(resolutions, table)
     with tempfile.TemporaryDirectory() as tmp:
         loaded = [load_material(spec, Path(tmp)) for spec in materials]
@@ -482,15 +488,29 @@ def run(materials: list[str], resolutions: list[tuple[int, int]], presets: list[
                         table.add(result)
                         for path, why in result["notes"].items():
                             table.note(f"  {path}: null: {why}")
+                        print_transport(result, frame, rates, table)
                 local.release()
         finally:  # the server never outlives the run
             if remote is not None:
                 remote.close()
     return {"benchmark": "scene", "device": device.name, "machine": machine_name(),
+            "copy_rates": rates,
             "material": ", ".join(f"{label} ({name})" for label, _, _, name in loaded),
             "layout": layout, "repeats": repeats, "reference_repeats": reference_repeats,
             "tiling": "texels on a side of the frame's texture footprint",
             "unavailable": unavailable, "frames": frames, "paper": PAPER}
+
+
+def print_transport(result: dict, frame: Frame, rates: dict, table: Table) -> None:
+    """Each server path's rate against the library call's, and its stages."""
+    if not result["stages"]:
+        return
+    library = result["ms"]["library"]
+    table.note("  of the library call's rate: " + ", ".join(
+        f"{path} {library / result['ms'][path]:.0%}" for path in REMOTE_PATHS
+        if result["ms"].get(path)))
+    stages.print_stages(result["stages"], frame.coords.nbytes, 12 * frame.evaluations, rates,
+                        table.out)
 
 
 # -- summaries and plot --------------------------------------------------------------------------

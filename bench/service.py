@@ -28,6 +28,7 @@ from typing import Callable
 import numpy as np
 
 from mlvq.bench.mixed_load import FRAME_ROWS, ROUNDS, UNSLICED, post_rows, run_mixed
+from mlvq.bench import stages
 from mlvq.bench.report import Column, Table
 from mlvq.cli import add_command
 from mlvq.kernels import make_evaluator
@@ -226,6 +227,7 @@ def run(args: argparse.Namespace) -> int:
                        f"chunks, 4 in flight: {pipelined['rows_per_s'] / 1e6:.2f} M rows/s "
                        f"({100 * pipelined['of_kernel']:.0f}% of kernel), "
                        f"{pipelined['p50_ms']:.1f} ms")
+            frame_stages = one_frame_stages(server.port, material, args.frame_rows, table)
         finally:
             server.stop()
         # this machine's rate drifts; a second kernel measurement brackets the run
@@ -235,9 +237,24 @@ def run(args: argparse.Namespace) -> int:
     if args.json:
         Path(args.json).write_text(json.dumps({
             "backend": args.backend, "material": material, "cpu_count": os.cpu_count(),
-            "kernel": kernel, "cells": cells, "pipelined_client": pipelined}, indent=1))
+            "kernel": kernel, "cells": cells, "pipelined_client": pipelined,
+            "frame_stages": frame_stages}, indent=1))
         print(f"wrote {args.json}")
     return 0
+
+
+def one_frame_stages(port: int, material: str, rows: int, table: Table) -> dict:
+    """The stages of one --frame-rows request (raw float32 over REST), alone in flight, from
+    the server's timers, against this machine's copy rate."""
+    body = random_coords(rows, seed=3).tobytes()
+    conn = http.client.HTTPConnection("127.0.0.1", port, timeout=600)
+    path = f"/evaluate?material={material}"
+    post_rows(conn, path, body, rows)  # warm-up: buffers sized, pages faulted in
+    got = stages.measure(f"http://127.0.0.1:{port}", lambda: post_rows(conn, path, body, rows))
+    conn.close()
+    rates = stages.copy_rates()
+    stages.print_stages({"http": got}, len(body), 12 * rows, rates, table.out)
+    return {"rows": rows, "stages": got, "copy_rates": rates}
 
 
 def mixed(args: argparse.Namespace) -> int:

@@ -184,9 +184,11 @@ class DataPlane:
                     started: float | None = None,
                     guard: Callable[[Awaitable[Any]], Awaitable[Any]] | None = None) -> T:
         """Decode (off the event loop above OFFLOAD_BYTES), evaluate, encode, observe.
-        `started` is when the transport began receiving the request; `guard` wraps the wait
-        for the device (REST cancels it when the client goes away)."""
-        t0 = time.perf_counter() if started is None else started
+        `started` is when the transport began receiving the request (its body is in hand
+        now); `guard` wraps the wait for the device (REST cancels it when the client goes
+        away)."""
+        received = time.perf_counter()
+        t0 = received if started is None else started
         model = ""
         try:
             # `size` cannot count tensors that a request takes from shared memory
@@ -213,13 +215,19 @@ class DataPlane:
                 self.core.stats(label).finished(False, time.perf_counter() - t0)
             raise
         self.metrics.requests.labels(protocol, model, "1").inc()
-        self._observe(protocol, model, t0, t1, t2, t3)
+        self._observe(protocol, model, t0, received, t1, t2, t3)
         return encoded
 
-    def _observe(self, protocol: str, model: str, t0: float, t1: float, t2: float,
-                 t3: float) -> None:
+    def sent(self, model: str, seconds: float) -> None:
+        """An HTTP answer took `seconds` to write to its connection."""
+        self.metrics.transfer_seconds.labels("send", model, "1").observe(seconds)
+
+    def _observe(self, protocol: str, model: str, t0: float, received: float, t1: float,
+                 t2: float, t3: float) -> None:
         m = self.metrics
-        m.transfer_seconds.labels("in", model, "1").observe(t1 - t0)
-        m.transfer_seconds.labels("out", model, "1").observe(t3 - t2)
+        if received > t0:  # gRPC receives the message before the handler runs
+            m.transfer_seconds.labels("receive", model, "1").observe(received - t0)
+        m.transfer_seconds.labels("parse", model, "1").observe(t1 - received)
+        m.transfer_seconds.labels("encode", model, "1").observe(t3 - t2)
         m.request_seconds.labels(protocol, model, "1").observe(t3 - t0)
         self.core.stats(model).finished(True, t3 - t0, t1 - t0, t3 - t2)

@@ -42,9 +42,11 @@ class Metrics:
         self.compute_seconds = Histogram("mlvq_compute_seconds", "Device time of one dispatch "
                                          "(upload, kernel, download)", MODEL, buckets=_LATENCY,
                                          registry=r)
-        self.transfer_seconds = Histogram("mlvq_transfer_seconds", "Receiving and decoding a "
-                                          "request body, encoding its answer",
-                                          ["direction", *MODEL], buckets=_LATENCY, registry=r)
+        self.transfer_seconds = Histogram(
+            "mlvq_transfer_seconds", "A request's transport stages: receive (its HTTP body "
+            "read), parse (bytes to a validated query), encode (the answer to bytes), send (the "
+            "HTTP answer written to the connection)", ["stage", *MODEL], buckets=_LATENCY,
+            registry=r)
         self.request_seconds = Histogram("mlvq_request_seconds", "Request latency in the server",
                                          ["protocol", *MODEL], buckets=_LATENCY, registry=r)
         self.queue_depth = Gauge("mlvq_queue_depth", "Requests waiting for the device", registry=r)

@@ -35,8 +35,10 @@ class PartsResponse(Response):
     """A response whose body is sent as several buffers (header + array view), no join copy."""
 
     def __init__(self, parts: Sequence[bytes | memoryview], media_type: str,
-                 headers: dict[str, str] | None = None, status_code: int = 200):
+                 headers: dict[str, str] | None = None, status_code: int = 200,
+                 sent: Callable[[float], None] | None = None):
         self.parts = parts
+        self.sent = sent  # told the seconds the parts took to write
         total = sum(len(p) if isinstance(p, bytes) else p.nbytes for p in parts)
         super().__init__(None, status_code, {**(headers or {}), "content-length": str(total)},
                          media_type)
@@ -44,9 +46,11 @@ class PartsResponse(Response):
     async def __call__(self, scope: Any, receive: Any, send: Any) -> None:
         await send({"type": "http.response.start", "status": self.status_code,
                     "headers": self.raw_headers})
-        last = len(self.parts) - 1
+        last, t0 = len(self.parts) - 1, time.perf_counter()
         for k, part in enumerate(self.parts):
             await send({"type": "http.response.body", "body": part, "more_body": k < last})
+        if self.sent is not None:
+            self.sent(time.perf_counter() - t0)
 
 
 class BearerAuth:
@@ -273,7 +277,8 @@ def _rest_routes(app: FastAPI, dataplane: DataPlane) -> None:
 
             def encode(query: wire.Query, result: wire.Answer) -> Response:
                 return PartsResponse(wire.rest_answer(result.rgb, answer), answer,
-                                     {"X-Material": result.material, "X-Quality": result.quality})
+                                     {"X-Material": result.material, "X-Quality": result.quality},
+                                     sent=lambda s: dataplane.sent(result.material, s))
 
             return await dataplane.infer("rest", decode, len(body), encode, started,
                                          lambda work: guarded(request, work))
@@ -329,10 +334,12 @@ def _v2_routes(app: FastAPI, dataplane: DataPlane) -> None:
 
             def encode(query: wire.Query, result: wire.Answer) -> Response:
                 parts, header_length = wire.v2_rest_answer(query, result)
+                sent = lambda s: dataplane.sent(result.material, s)  # noqa: E731
                 if header_length is None:
-                    return PartsResponse(parts, wire.JSON)
+                    return PartsResponse(parts, wire.JSON, sent=sent)
                 return PartsResponse(parts, wire.OCTETS,
-                                     {"Inference-Header-Content-Length": str(header_length)})
+                                     {"Inference-Header-Content-Length": str(header_length)},
+                                     sent=sent)
 
             return await dataplane.infer("v2", decode, len(body), encode, started,
                                          lambda work: guarded(request, work))
