@@ -643,10 +643,11 @@ def grpc_answer(query: Query, answer: Answer) -> Any:
     out = pb.ModelInferResponse.InferOutputTensor(name=OUTPUT, datatype="FP32",
                                                   shape=list(rgb.shape))
     params: dict[str, Any] = {"quality": answer.quality}
-    raws = [np.ascontiguousarray(rgb, F32).tobytes()]
-    if query.output_region is not None:  # the dataplane wrote it there
+    if query.output_region is not None:  # the dataplane wrote it there: no bytes to copy
         params.update(_shared_answer(query.output_region, rgb))
         raws = []
+    else:
+        raws = [np.ascontiguousarray(rgb, F32).tobytes()]
     for key, value in params.items():
         if isinstance(value, str):
             out.parameters[key].string_param = value

@@ -173,3 +173,23 @@ def test_only_local_clients_may_register(tmp_path):
     dataplane = DataPlane(Core(ServiceConfig(backend="numpy")))
     with pytest.raises(Forbidden, match="loopback"):
         dataplane.register_shared_memory("r", "/anything", 0, 8, local=False)
+
+
+def test_an_answer_in_shared_memory_is_not_copied_into_the_message():
+    """The gRPC answer of a frame decoded into its output region carries no RGB bytes, and
+    encoding it made none (it copied the whole answer into bytes, then dropped them)."""
+    import tracemalloc
+
+    from mlvq.service import wire
+    rgb = np.zeros((682_280, 3), np.float32)
+    q = wire.Query("first", np.zeros((682_280, 6), np.float32), 682_280,
+                   output_region=wire.Shared("out", rgb.nbytes, 0))
+    tracemalloc.start()
+    try:
+        response = wire.grpc_answer(q, wire.Answer("first", rgb, "standard"))
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    assert not response.raw_output_contents
+    assert response.outputs[0].parameters["shared_memory_byte_size"].int64_param == rgb.nbytes
+    assert peak < rgb.nbytes // 8, f"encoding allocated {peak} bytes"
