@@ -52,7 +52,7 @@ class Servicer:
         regions = self.dataplane.shared_memory
         return await self.dataplane.infer(
             "grpc", lambda: wire.query_from_grpc(model, request, regions), request.ByteSize(),
-            wire.grpc_answer)
+            wire.grpc_answer_bytes)
 
     async def ModelStatistics(self, request: Any, context: Any) -> Any:
         stats = []
@@ -142,6 +142,11 @@ def _parser(message: Any) -> Callable[[bytes], Any]:
     return parse
 
 
+def _serialized(message: Any) -> bytes:
+    """A response message's bytes; one already serialized (ModelInfer's) as it is."""
+    return message if isinstance(message, bytes) else message.SerializeToString()
+
+
 def _model_of(request: Any) -> str:
     """The model a request message names, for the failure metric."""
     if isinstance(request, Undecodable):
@@ -192,7 +197,7 @@ async def start_grpc(dataplane: DataPlane) -> tuple[grpc.aio.Server, int]:
     servicer = Servicer(dataplane)
     handlers = {name: grpc.unary_unary_rpc_method_handler(
         _wrap(servicer, name), request_deserializer=_parser(req),
-        response_serializer=resp.SerializeToString) for name, (req, resp) in _METHODS.items()}
+        response_serializer=_serialized) for name, (req, _) in _METHODS.items()}
     server.add_generic_rpc_handlers((grpc.method_handlers_generic_handler(SERVICE, handlers),))
     port = server.add_insecure_port(f"{config.host}:{config.grpc_port}")
     await server.start()

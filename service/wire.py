@@ -636,17 +636,17 @@ def query_from_grpc(model: str, request: Any, regions: Regions) -> Query:
     return query_from_v2(model, inputs, request.parameters, outputs, True, request.id, regions)
 
 
-def grpc_answer(query: Query, answer: Answer) -> Any:
-    """v2 gRPC ModelInferResponse: RGB as raw_output_contents or in shared memory; the
-    output's parameters say which preset decoded it."""
+def grpc_answer(query: Query, answer: Answer, rgb_bytes: bool = True) -> Any:
+    """v2 gRPC ModelInferResponse: RGB as raw_output_contents (unless `rgb_bytes` is False)
+    or in shared memory; the output's parameters say which preset decoded it."""
     rgb = answer.rgb
     out = pb.ModelInferResponse.InferOutputTensor(name=OUTPUT, datatype="FP32",
                                                   shape=list(rgb.shape))
     params: dict[str, Any] = {"quality": answer.quality}
+    raws = []
     if query.output_region is not None:  # the dataplane wrote it there: no bytes to copy
         params.update(_shared_answer(query.output_region, rgb))
-        raws = []
-    else:
+    elif rgb_bytes:
         raws = [np.ascontiguousarray(rgb, F32).tobytes()]
     for key, value in params.items():
         if isinstance(value, str):
@@ -655,6 +655,30 @@ def grpc_answer(query: Query, answer: Answer) -> Any:
             out.parameters[key].int64_param = value
     return pb.ModelInferResponse(model_name=answer.material, model_version="1", id=query.id,
                                  outputs=[out], raw_output_contents=raws)
+
+
+# ModelInferResponse's raw_output_contents: field 6, length-delimited (wire type 2)
+_RAW_OUTPUT_TAG = bytes([6 << 3 | 2])
+
+
+def grpc_answer_bytes(query: Query, answer: Answer) -> bytes:
+    """`grpc_answer` serialized, the RGB bytes copied once, into the serialization (a message
+    would take a copy of them and serialize a second one). A repeated field may follow the
+    message's other fields, so they are appended to its serialization."""
+    head = grpc_answer(query, answer, rgb_bytes=False).SerializeToString()
+    if query.output_region is not None:
+        return head
+    rgb = np.ascontiguousarray(answer.rgb, F32)
+    return b"".join((head, _RAW_OUTPUT_TAG, _varint(rgb.nbytes), rgb.reshape(-1).view(np.uint8)))
+
+
+def _varint(n: int) -> bytes:
+    out = bytearray()
+    while n >= 0x80:
+        out.append(n & 0x7F | 0x80)
+        n >>= 7
+    out.append(n)
+    return bytes(out)
 
 
 def _shared_answer(region: Shared, rgb: np.ndarray) -> dict[str, Any]:

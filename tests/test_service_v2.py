@@ -307,3 +307,20 @@ def test_grpc_status_codes_and_size_limit(served):
         with pytest.raises(grpc.RpcError) as err:
             call(b"")
         assert err.value.code() == grpc.StatusCode.UNIMPLEMENTED
+
+
+@pytest.mark.parametrize("rows", [0, 1, 5, 40_000])
+@pytest.mark.parametrize("region", [None, "out"])
+def test_the_serialized_grpc_answer_is_the_message(rows, region):
+    """ModelInfer answers bytes serialized with the RGB appended in one copy: they parse to
+    the message grpc_answer builds, field for field."""
+    from mlvq.service import open_inference_pb2 as pb
+    from mlvq.service import wire
+    rgb = np.random.default_rng(rows).random((rows, 3), np.float32)
+    q = wire.Query("first", np.zeros((rows, 6), np.float32), rows, id="req-7",
+                   output_region=wire.Shared(region, rgb.nbytes, 12) if region else None)
+    answer = wire.Answer("first", rgb, "fast")
+    got = pb.ModelInferResponse.FromString(wire.grpc_answer_bytes(q, answer))
+    assert got == wire.grpc_answer(q, answer)
+    if region is None:
+        assert np.frombuffer(got.raw_output_contents[0], np.float32).tobytes() == rgb.tobytes()
