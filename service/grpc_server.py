@@ -47,12 +47,12 @@ class Servicer:
             inputs=[tensor(**t) for t in meta["inputs"]],
             outputs=[tensor(**t) for t in meta["outputs"]])
 
-    async def ModelInfer(self, request: Any, context: Any) -> Any:
-        model = self.dataplane.model(request.model_name, request.model_version)
-        regions = self.dataplane.shared_memory
+    async def ModelInfer(self, request: wire.SplitInfer, context: Any) -> Any:
+        message, regions = request.message, self.dataplane.shared_memory
+        model = self.dataplane.model(message.model_name, message.model_version)
         return await self.dataplane.infer(
-            "grpc", lambda: wire.query_from_grpc(model, request, regions), request.ByteSize(),
-            wire.grpc_answer_bytes)
+            "grpc", lambda: wire.query_from_grpc(model, message, regions, request.raw_inputs),
+            request.nbytes, wire.grpc_answer_bytes)
 
     async def ModelStatistics(self, request: Any, context: Any) -> Any:
         stats = []
@@ -134,9 +134,13 @@ class Undecodable:
 
 
 def _parser(message: Any) -> Callable[[bytes], Any]:
+    # ModelInfer's tensors stay in the received bytes (wire.split_infer_request)
+    parse_bytes = wire.split_infer_request if message is pb.ModelInferRequest \
+        else message.FromString
+
     def parse(data: bytes) -> Any:
         try:
-            return message.FromString(data)
+            return parse_bytes(data)
         except Exception as exc:  # DecodeError, or a nesting limit
             return Undecodable(message.DESCRIPTOR.name, exc)
     return parse
@@ -151,6 +155,8 @@ def _model_of(request: Any) -> str:
     """The model a request message names, for the failure metric."""
     if isinstance(request, Undecodable):
         return ""
+    if isinstance(request, wire.SplitInfer):
+        request = request.message
     for field in ("model_name", "name"):
         if field in request.DESCRIPTOR.fields_by_name:
             return getattr(request, field)

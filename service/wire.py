@@ -614,10 +614,65 @@ def v2_rest_answer(query: Query, answer: Answer) -> tuple[list, int | None]:
                                    np.asarray(rgb, F32).reshape(-1))], None
 
 
-def query_from_grpc(model: str, request: Any, regions: Regions) -> Query:
+class SplitInfer(NamedTuple):
+    """A received ModelInferRequest: its raw_input_contents as views of the received bytes,
+    the rest of it parsed."""
+
+    message: Any
+    raw_inputs: list[memoryview]
+    nbytes: int  # as received
+
+
+_RAW_INPUT_FIELD = 7  # ModelInferRequest's raw_input_contents
+
+
+def split_infer_request(data: bytes) -> SplitInfer:
+    """Parse a serialized ModelInferRequest, leaving each raw_input_contents entry (a whole
+    tensor) where it is in `data`: protobuf would copy it into the message, and again into
+    the bytes it hands out. The other top-level fields go to protobuf as they are."""
+    view = memoryview(data)
+    rest, raws, pos = bytearray(), [], 0
+    while pos < len(view):
+        start = pos
+        tag, pos = _read_varint(view, pos)
+        kind = tag & 7
+        if kind == 0:
+            _, pos = _read_varint(view, pos)
+        elif kind in (1, 5):
+            pos += 8 if kind == 1 else 4
+        elif kind == 2:
+            length, pos = _read_varint(view, pos)
+            pos += length
+        else:
+            raise ValueError(f"unexpected wire type {kind} at byte {start}")
+        if pos > len(view):
+            raise ValueError(f"the field at byte {start} runs past the message's end")
+        if kind == 2 and tag >> 3 == _RAW_INPUT_FIELD:
+            raws.append(view[pos - length:pos])
+        else:
+            rest += view[start:pos]
+    return SplitInfer(pb.ModelInferRequest.FromString(bytes(rest)), raws, len(view))
+
+
+def _read_varint(view: memoryview, pos: int) -> tuple[int, int]:
+    value = shift = 0
+    while shift < 64:
+        if pos >= len(view):
+            raise ValueError("the message ends inside a varint")
+        byte = view[pos]
+        pos += 1
+        value |= (byte & 0x7F) << shift
+        if byte < 0x80:
+            return value, pos
+        shift += 7
+    raise ValueError("a varint longer than 10 bytes")
+
+
+def query_from_grpc(model: str, request: Any, regions: Regions,
+                    raws: list[memoryview] | None = None) -> Query:
     """v2 gRPC ModelInferRequest: raw_input_contents (one per input not in shared memory, in
-    order), contents, or a shared-memory region."""
-    raws = list(request.raw_input_contents)
+    order; `raws` when split off on receipt), contents, or a shared-memory region."""
+    raws = list(request.raw_input_contents) if raws is None else raws
     carried = [k for k, t in enumerate(request.inputs)
                if "shared_memory_region" not in t.parameters]
     if raws and len(raws) != len(carried):

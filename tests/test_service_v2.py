@@ -324,3 +324,42 @@ def test_the_serialized_grpc_answer_is_the_message(rows, region):
     assert got == wire.grpc_answer(q, answer)
     if region is None:
         assert np.frombuffer(got.raw_output_contents[0], np.float32).tobytes() == rgb.tobytes()
+
+
+def _infer_request(raws: int, region: bool = False):
+    from mlvq.service import open_inference_pb2 as pb
+    req = pb.ModelInferRequest(model_name="first", model_version="1", id="x" * 200)
+    req.parameters["quality"].string_param = "fast"
+    for k in range(raws):
+        t = req.inputs.add(name=f"IN{k}", datatype="FP32", shape=[k + 1, 6])
+        t.parameters["note"].int64_param = k
+        req.raw_input_contents.append(np.full((k + 1, 6), k, np.float32).tobytes() * (k + 1))
+    if region:
+        t = req.inputs.add(name="MASK", datatype="BOOL", shape=[3])
+        t.parameters["shared_memory_region"].string_param = "r"
+    req.outputs.add(name="RGB")
+    return req
+
+
+@pytest.mark.parametrize("raws", [0, 1, 3])
+def test_a_received_infer_request_keeps_its_tensors_in_place(raws):
+    """split_infer_request parses what protobuf parses, the raw tensors as views of the
+    received bytes (not copies)."""
+    from mlvq.service import open_inference_pb2 as pb
+    from mlvq.service import wire
+    req = _infer_request(raws, region=raws == 1)
+    data = req.SerializeToString()
+    split = wire.split_infer_request(data)
+    whole = pb.ModelInferRequest.FromString(data)
+    assert [bytes(r) for r in split.raw_inputs] == list(whole.raw_input_contents)
+    del whole.raw_input_contents[:]
+    assert split.message == whole and split.nbytes == len(data)
+    assert all(r.obj is data for r in split.raw_inputs)
+
+
+@pytest.mark.parametrize("cut", [1, 5, -1, -7])
+def test_a_cut_infer_request_is_refused(cut):
+    from mlvq.service import wire
+    data = _infer_request(2).SerializeToString()
+    with pytest.raises(Exception):
+        wire.split_infer_request(data[:cut] if cut > 0 else data[:len(data) + cut])
