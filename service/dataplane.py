@@ -33,9 +33,14 @@ T = TypeVar("T")
 
 PROBES = frozenset({"live", "ready"})  # health probes need no token
 EXTENSIONS = ["binary_tensor_data", "model_repository", "statistics", "system_shared_memory"]
-# Bodies above this many bytes are decoded and validated off the event loop (a thread hop
-# costs ~0.1 ms; 1 MiB of float32 rows takes ~1 ms to validate).
+# Bodies above this many bytes are decoded off the event loop where decoding can take long (a
+# thread hop costs ~0.1 ms on an idle machine, 5-15 ms on a busy one; 1 MiB of JSON rows
+# takes ~10 ms to parse).
 OFFLOAD_BYTES = 1 << 20
+
+
+def _never(query: wire.Query) -> bool:
+    return False
 
 
 class DataPlane:
@@ -182,17 +187,20 @@ class DataPlane:
     async def infer(self, protocol: str, decode: Callable[[], wire.Query], size: int,
                     encode: Callable[[wire.Query, wire.Answer], T],
                     started: float | None = None,
-                    guard: Callable[[Awaitable[Any]], Awaitable[Any]] | None = None) -> T:
-        """Decode (off the event loop above OFFLOAD_BYTES), evaluate, encode, observe.
-        `started` is when the transport began receiving the request (its body is in hand
-        now); `guard` wraps the wait for the device (REST cancels it when the client goes
-        away)."""
+                    guard: Callable[[Awaitable[Any]], Awaitable[Any]] | None = None,
+                    views: bool = False,
+                    json_answer: Callable[[wire.Query], bool] = _never) -> T:
+        """Decode (off the event loop above OFFLOAD_BYTES, unless `views` says the decode
+        only makes views of the body), evaluate, encode (off the event loop when
+        `json_answer` says the answer is JSON, of many rows), observe. `started` is when the
+        transport began receiving the request (its body is in hand now); `guard` wraps the
+        wait for the device (REST cancels it when the client goes away)."""
         received = time.perf_counter()
         t0 = received if started is None else started
         model = ""
         try:
             # `size` cannot count tensors that a request takes from shared memory
-            if size > OFFLOAD_BYTES or self.shared_memory.active:
+            if not views and (size > OFFLOAD_BYTES or self.shared_memory.active):
                 query = await asyncio.get_running_loop().run_in_executor(None, decode)
             else:
                 query = decode()
@@ -202,7 +210,8 @@ class DataPlane:
             answer = await (guard(work) if guard else work)
             model = answer.material
             t2 = time.perf_counter()
-            if answer.rgb.nbytes > json_process.ARRAY_THRESHOLD:  # a JSON answer holds the GIL
+            # a JSON answer holds the GIL; binary ones are views
+            if answer.rgb.nbytes > json_process.ARRAY_THRESHOLD and json_answer(query):
                 encoded = await asyncio.get_running_loop().run_in_executor(
                     None, encode, query, answer)
             else:

@@ -280,8 +280,11 @@ def _rest_routes(app: FastAPI, dataplane: DataPlane) -> None:
                                      {"X-Material": result.material, "X-Quality": result.quality},
                                      sent=lambda s: dataplane.sent(result.material, s))
 
+            # a binary body without a mask is decoded as views of it
+            views = media != wire.JSON and request.headers.get("mask-length") is None
             return await dataplane.infer("rest", decode, len(body), encode, started,
-                                         lambda work: guarded(request, work))
+                                         lambda work: guarded(request, work), views,
+                                         lambda query: answer == wire.JSON)
 
     @app.get("/materials")
     async def materials() -> dict:
@@ -342,7 +345,9 @@ def _v2_routes(app: FastAPI, dataplane: DataPlane) -> None:
                                      sent=sent)
 
             return await dataplane.infer("v2", decode, len(body), encode, started,
-                                         lambda work: guarded(request, work))
+                                         lambda work: guarded(request, work),
+                                         json_answer=lambda query: not query.binary_output
+                                         and query.output_region is None)
 
     for prefix in ("/v2/models/{model}", "/v2/models/{model}/versions/{version}"):
         app.add_api_route(prefix, model_metadata, methods=["GET"])

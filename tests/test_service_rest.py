@@ -368,3 +368,29 @@ def test_quality_half_where_the_set_cannot_hold_it_is_a_400(tmp_path):
         r = post_raw(http, x, quality="half")
         assert r.status_code == 400 and "rows below 65536" in r.json()["error"]
         assert rgb_of(post_raw(http, x, quality="standard")).shape == (50, 3)
+
+
+def test_a_binary_frame_is_decoded_and_encoded_on_the_event_loop(served, monkeypatch):
+    """A raw body without a mask is views of the body, and its answer views of the RGB: on a
+    busy machine a thread hop for either cost 5-15 ms a frame. A JSON answer, which holds the
+    GIL while it is written, still goes off the loop."""
+    import threading
+
+    from mlvq.service import dataplane, wire
+    server, http, ref = served
+    monkeypatch.setattr(dataplane, "OFFLOAD_BYTES", 1000)  # this server's bodies are small
+    threads: dict[str, str] = {}
+    for name in ("query_from_rest", "rest_answer"):
+        real = getattr(wire, name)
+
+        def spy(*args, real=real, name=name):
+            threads[name] = threading.current_thread().name
+            return real(*args)
+        monkeypatch.setattr(wire, name, spy)
+    x = random_coords(20_000, seed=5)
+    ref.check(rgb_of(post_raw(http, x)), "first", x)
+    assert threads == {"query_from_rest": server.thread.name, "rest_answer": server.thread.name}
+    r = http.post("/evaluate", params={"material": "first"}, content=x.tobytes(),
+                  headers={"Accept": "application/json"})
+    assert r.status_code == 200 and len(r.json()["rgb"]) == len(x)
+    assert threads["rest_answer"] != server.thread.name
