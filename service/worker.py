@@ -167,7 +167,7 @@ class DeviceWorker:
                     logger.exception("dispatch of %d requests failed", len(batch))
                     self._fail(batch)
                 batch = None
-            elif self._stopping:
+            elif self._stopping and not self._jobs:  # every queued request answered
                 break
         for lset in list(self._resident):
             self._release(lset)
