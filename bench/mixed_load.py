@@ -3,8 +3,8 @@ whole frames back to back (three clients, 682 280 rows each: the covered pixels 
 scene's 1920x1080 frame) while a preview client sends a 1 000-row request every 50 ms. For each
 `--slice-rows` value the server starts afresh; the small requests run alone once, then the
 frames alone and both at once take turns for `--mixed-rounds` rounds (so that a load burst on a
-shared machine hits both alike). The table gives the frames' median rate mixed against alone, and the
-small requests' p50/p99 alone and mixed (all mixed rounds pooled)."""
+shared machine hits both alike). The table gives the frames' median rate mixed against alone,
+and the small requests' p50/p99 alone and mixed (all mixed rounds pooled)."""
 
 from __future__ import annotations
 

@@ -241,7 +241,8 @@ def soak(server: Server, material: str, pool: list, args: argparse.Namespace) ->
                 lost, wrong = len(tally.lost), len(tally.wrong)
             row = {"elapsed_s": elapsed, "requests": ok, "refused": refused,
                    "rows_per_s": (rows - last[2]) / max(elapsed - last[0], 1e-9) / 1e6,
-                   **percentiles(lat), "rss_mb": samples[-1][1] / 2**20, "lost": lost, "wrong": wrong}
+                   **percentiles(lat), "rss_mb": samples[-1][1] / 2**20, "lost": lost,
+                   "wrong": wrong}
             intervals.append(row)
             table.add(row)
             last = (elapsed, ok, rows, last[3] + len(lat))

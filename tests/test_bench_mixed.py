@@ -11,7 +11,8 @@ from mlvq.cli import main
 
 def test_mixed_load_smoke(tmp_path, capsys):
     out = tmp_path / "mixed.json"
-    assert main(["bench", "service", "--mixed", "--backend", "numpy", "--seconds", "1.5", "--mixed-rounds", "1",
+    assert main(["bench", "service", "--mixed", "--backend", "numpy", "--seconds", "1.5",
+                 "--mixed-rounds", "1",
                  "--frame-rows", "20000", "--mixed-slices", "5000,unsliced",
                  "--json", str(out)]) == 0
     rows = json.loads(out.read_text())["mixed"]
