@@ -624,6 +624,9 @@ class SplitInfer(NamedTuple):
 
 
 _RAW_INPUT_FIELD = 7  # ModelInferRequest's raw_input_contents
+# Past this many top-level fields (parameters are one each) the walk, in Python, would cost more
+# than protobuf's copies: such a message is parsed by protobuf whole.
+_MAX_WALKED_FIELDS = 1024
 
 
 def split_infer_request(data: bytes) -> SplitInfer:
@@ -632,7 +635,9 @@ def split_infer_request(data: bytes) -> SplitInfer:
     the bytes it hands out. The other top-level fields go to protobuf as they are."""
     view = memoryview(data)
     rest, raws, pos = bytearray(), [], 0
-    while pos < len(view):
+    for _ in range(_MAX_WALKED_FIELDS):
+        if pos >= len(view):
+            return SplitInfer(pb.ModelInferRequest.FromString(bytes(rest)), raws, len(view))
         start = pos
         tag, pos = _read_varint(view, pos)
         kind = tag & 7
@@ -651,7 +656,10 @@ def split_infer_request(data: bytes) -> SplitInfer:
             raws.append(view[pos - length:pos])
         else:
             rest += view[start:pos]
-    return SplitInfer(pb.ModelInferRequest.FromString(bytes(rest)), raws, len(view))
+    message = pb.ModelInferRequest.FromString(data)
+    raws = [memoryview(r) for r in message.raw_input_contents]
+    del message.raw_input_contents[:]
+    return SplitInfer(message, raws, len(view))
 
 
 def _read_varint(view: memoryview, pos: int) -> tuple[int, int]:

@@ -357,6 +357,22 @@ def test_a_received_infer_request_keeps_its_tensors_in_place(raws):
     assert all(r.obj is data for r in split.raw_inputs)
 
 
+def test_an_infer_request_of_many_fields_is_parsed_by_protobuf_whole():
+    """Thousands of parameters would make the walk slow (it runs in Python): past a bound
+    protobuf parses the message, the same request."""
+    from mlvq.service import open_inference_pb2 as pb
+    from mlvq.service import wire
+    req = _infer_request(2)
+    for k in range(5000):
+        req.parameters[f"p{k}"].int64_param = k
+    data = req.SerializeToString()
+    split = wire.split_infer_request(data)
+    whole = pb.ModelInferRequest.FromString(data)
+    assert [bytes(r) for r in split.raw_inputs] == list(whole.raw_input_contents)
+    del whole.raw_input_contents[:]
+    assert split.message == whole and len(split.message.parameters) == 5001
+
+
 @pytest.mark.parametrize("cut", [1, 5, -1, -7])
 def test_a_cut_infer_request_is_refused(cut):
     from mlvq.service import wire
