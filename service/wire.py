@@ -616,10 +616,10 @@ def v2_rest_answer(query: Query, answer: Answer) -> tuple[list, int | None]:
 
 class SplitInfer(NamedTuple):
     """A received ModelInferRequest: its raw_input_contents as views of the received bytes,
-    the rest of it parsed."""
+    the rest of it parsed (raw_inputs None: they are in the message, parsed whole)."""
 
     message: Any
-    raw_inputs: list[memoryview]
+    raw_inputs: list[memoryview] | None
     nbytes: int  # as received
 
 
@@ -656,10 +656,7 @@ def split_infer_request(data: bytes) -> SplitInfer:
             raws.append(view[pos - length:pos])
         else:
             rest += view[start:pos]
-    message = pb.ModelInferRequest.FromString(data)
-    raws = [memoryview(r) for r in message.raw_input_contents]
-    del message.raw_input_contents[:]
-    return SplitInfer(message, raws, len(view))
+    return SplitInfer(pb.ModelInferRequest.FromString(data), None, len(view))
 
 
 def _read_varint(view: memoryview, pos: int) -> tuple[int, int]:

@@ -367,10 +367,9 @@ def test_an_infer_request_of_many_fields_is_parsed_by_protobuf_whole():
         req.parameters[f"p{k}"].int64_param = k
     data = req.SerializeToString()
     split = wire.split_infer_request(data)
-    whole = pb.ModelInferRequest.FromString(data)
-    assert [bytes(r) for r in split.raw_inputs] == list(whole.raw_input_contents)
-    del whole.raw_input_contents[:]
-    assert split.message == whole and len(split.message.parameters) == 5001
+    assert split.raw_inputs is None and len(split.message.raw_input_contents) == 2
+    assert split.message == pb.ModelInferRequest.FromString(data)
+    assert len(split.message.parameters) == 5001
 
 
 @pytest.mark.parametrize("cut", [1, 5, -1, -7])
