@@ -614,10 +614,70 @@ def v2_rest_answer(query: Query, answer: Answer) -> tuple[list, int | None]:
                                    np.asarray(rgb, F32).reshape(-1))], None
 
 
-def query_from_grpc(model: str, request: Any, regions: Regions) -> Query:
+class SplitInfer(NamedTuple):
+    """A received ModelInferRequest: its raw_input_contents as views of the received bytes,
+    the rest of it parsed (raw_inputs None: they are in the message, parsed whole)."""
+
+    message: Any
+    raw_inputs: list[memoryview] | None
+    nbytes: int  # as received
+
+
+_RAW_INPUT_FIELD = 7  # ModelInferRequest's raw_input_contents
+# Past this many top-level fields (parameters are one each) the walk, in Python, would cost more
+# than protobuf's copies: such a message is parsed by protobuf whole.
+_MAX_WALKED_FIELDS = 1024
+
+
+def split_infer_request(data: bytes) -> SplitInfer:
+    """Parse a serialized ModelInferRequest, leaving each raw_input_contents entry (a whole
+    tensor) where it is in `data`: protobuf would copy it into the message, and again into
+    the bytes it hands out. The other top-level fields go to protobuf as they are."""
+    view = memoryview(data)
+    rest, raws, pos = bytearray(), [], 0
+    for _ in range(_MAX_WALKED_FIELDS):
+        if pos >= len(view):
+            return SplitInfer(pb.ModelInferRequest.FromString(bytes(rest)), raws, len(view))
+        start = pos
+        tag, pos = _read_varint(view, pos)
+        kind = tag & 7
+        if kind == 0:
+            _, pos = _read_varint(view, pos)
+        elif kind in (1, 5):
+            pos += 8 if kind == 1 else 4
+        elif kind == 2:
+            length, pos = _read_varint(view, pos)
+            pos += length
+        else:
+            raise ValueError(f"unexpected wire type {kind} at byte {start}")
+        if pos > len(view):
+            raise ValueError(f"the field at byte {start} runs past the message's end")
+        if kind == 2 and tag >> 3 == _RAW_INPUT_FIELD:
+            raws.append(view[pos - length:pos])
+        else:
+            rest += view[start:pos]
+    return SplitInfer(pb.ModelInferRequest.FromString(data), None, len(view))
+
+
+def _read_varint(view: memoryview, pos: int) -> tuple[int, int]:
+    value = shift = 0
+    while shift < 64:
+        if pos >= len(view):
+            raise ValueError("the message ends inside a varint")
+        byte = view[pos]
+        pos += 1
+        value |= (byte & 0x7F) << shift
+        if byte < 0x80:
+            return value, pos
+        shift += 7
+    raise ValueError("a varint longer than 10 bytes")
+
+
+def query_from_grpc(model: str, request: Any, regions: Regions,
+                    raws: list[memoryview] | None = None) -> Query:
     """v2 gRPC ModelInferRequest: raw_input_contents (one per input not in shared memory, in
-    order), contents, or a shared-memory region."""
-    raws = list(request.raw_input_contents)
+    order; `raws` when split off on receipt), contents, or a shared-memory region."""
+    raws = list(request.raw_input_contents) if raws is None else raws
     carried = [k for k, t in enumerate(request.inputs)
                if "shared_memory_region" not in t.parameters]
     if raws and len(raws) != len(carried):
@@ -636,17 +696,18 @@ def query_from_grpc(model: str, request: Any, regions: Regions) -> Query:
     return query_from_v2(model, inputs, request.parameters, outputs, True, request.id, regions)
 
 
-def grpc_answer(query: Query, answer: Answer) -> Any:
-    """v2 gRPC ModelInferResponse: RGB as raw_output_contents or in shared memory; the
-    output's parameters say which preset decoded it."""
+def grpc_answer(query: Query, answer: Answer, rgb_bytes: bool = True) -> Any:
+    """v2 gRPC ModelInferResponse: RGB as raw_output_contents (unless `rgb_bytes` is False)
+    or in shared memory; the output's parameters say which preset decoded it."""
     rgb = answer.rgb
     out = pb.ModelInferResponse.InferOutputTensor(name=OUTPUT, datatype="FP32",
                                                   shape=list(rgb.shape))
     params: dict[str, Any] = {"quality": answer.quality}
-    raws = [np.ascontiguousarray(rgb, F32).tobytes()]
-    if query.output_region is not None:  # the dataplane wrote it there
+    raws = []
+    if query.output_region is not None:  # the dataplane wrote it there: no bytes to copy
         params.update(_shared_answer(query.output_region, rgb))
-        raws = []
+    elif rgb_bytes:
+        raws = [np.ascontiguousarray(rgb, F32).tobytes()]
     for key, value in params.items():
         if isinstance(value, str):
             out.parameters[key].string_param = value
@@ -654,6 +715,30 @@ def grpc_answer(query: Query, answer: Answer) -> Any:
             out.parameters[key].int64_param = value
     return pb.ModelInferResponse(model_name=answer.material, model_version="1", id=query.id,
                                  outputs=[out], raw_output_contents=raws)
+
+
+# ModelInferResponse's raw_output_contents: field 6, length-delimited (wire type 2)
+_RAW_OUTPUT_TAG = bytes([6 << 3 | 2])
+
+
+def grpc_answer_bytes(query: Query, answer: Answer) -> bytes:
+    """`grpc_answer` serialized, the RGB bytes copied once, into the serialization (a message
+    would take a copy of them and serialize a second one). A repeated field may follow the
+    message's other fields, so they are appended to its serialization."""
+    head = grpc_answer(query, answer, rgb_bytes=False).SerializeToString()
+    if query.output_region is not None:
+        return head
+    rgb = np.ascontiguousarray(answer.rgb, F32)
+    return b"".join((head, _RAW_OUTPUT_TAG, _varint(rgb.nbytes), rgb.reshape(-1).view(np.uint8)))
+
+
+def _varint(n: int) -> bytes:
+    out = bytearray()
+    while n >= 0x80:
+        out.append(n & 0x7F | 0x80)
+        n >>= 7
+    out.append(n)
+    return bytes(out)
 
 
 def _shared_answer(region: Shared, rgb: np.ndarray) -> dict[str, Any]:

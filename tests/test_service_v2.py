@@ -307,3 +307,74 @@ def test_grpc_status_codes_and_size_limit(served):
         with pytest.raises(grpc.RpcError) as err:
             call(b"")
         assert err.value.code() == grpc.StatusCode.UNIMPLEMENTED
+
+
+@pytest.mark.parametrize("rows", [0, 1, 5, 40_000])
+@pytest.mark.parametrize("region", [None, "out"])
+def test_the_serialized_grpc_answer_is_the_message(rows, region):
+    """ModelInfer answers bytes serialized with the RGB appended in one copy: they parse to
+    the message grpc_answer builds, field for field."""
+    from mlvq.service import open_inference_pb2 as pb
+    from mlvq.service import wire
+    rgb = np.random.default_rng(rows).random((rows, 3), np.float32)
+    q = wire.Query("first", np.zeros((rows, 6), np.float32), rows, id="req-7",
+                   output_region=wire.Shared(region, rgb.nbytes, 12) if region else None)
+    answer = wire.Answer("first", rgb, "fast")
+    got = pb.ModelInferResponse.FromString(wire.grpc_answer_bytes(q, answer))
+    assert got == wire.grpc_answer(q, answer)
+    if region is None:
+        assert np.frombuffer(got.raw_output_contents[0], np.float32).tobytes() == rgb.tobytes()
+
+
+def _infer_request(raws: int, region: bool = False):
+    from mlvq.service import open_inference_pb2 as pb
+    req = pb.ModelInferRequest(model_name="first", model_version="1", id="x" * 200)
+    req.parameters["quality"].string_param = "fast"
+    for k in range(raws):
+        t = req.inputs.add(name=f"IN{k}", datatype="FP32", shape=[k + 1, 6])
+        t.parameters["note"].int64_param = k
+        req.raw_input_contents.append(np.full((k + 1, 6), k, np.float32).tobytes() * (k + 1))
+    if region:
+        t = req.inputs.add(name="MASK", datatype="BOOL", shape=[3])
+        t.parameters["shared_memory_region"].string_param = "r"
+    req.outputs.add(name="RGB")
+    return req
+
+
+@pytest.mark.parametrize("raws", [0, 1, 3])
+def test_a_received_infer_request_keeps_its_tensors_in_place(raws):
+    """split_infer_request parses what protobuf parses, the raw tensors as views of the
+    received bytes (not copies)."""
+    from mlvq.service import open_inference_pb2 as pb
+    from mlvq.service import wire
+    req = _infer_request(raws, region=raws == 1)
+    data = req.SerializeToString()
+    split = wire.split_infer_request(data)
+    whole = pb.ModelInferRequest.FromString(data)
+    assert [bytes(r) for r in split.raw_inputs] == list(whole.raw_input_contents)
+    del whole.raw_input_contents[:]
+    assert split.message == whole and split.nbytes == len(data)
+    assert all(r.obj is data for r in split.raw_inputs)
+
+
+def test_an_infer_request_of_many_fields_is_parsed_by_protobuf_whole():
+    """Thousands of parameters would make the walk slow (it runs in Python): past a bound
+    protobuf parses the message, the same request."""
+    from mlvq.service import open_inference_pb2 as pb
+    from mlvq.service import wire
+    req = _infer_request(2)
+    for k in range(5000):
+        req.parameters[f"p{k}"].int64_param = k
+    data = req.SerializeToString()
+    split = wire.split_infer_request(data)
+    assert split.raw_inputs is None and len(split.message.raw_input_contents) == 2
+    assert split.message == pb.ModelInferRequest.FromString(data)
+    assert len(split.message.parameters) == 5001
+
+
+@pytest.mark.parametrize("cut", [1, 5, -1, -7])
+def test_a_cut_infer_request_is_refused(cut):
+    from mlvq.service import wire
+    data = _infer_request(2).SerializeToString()
+    with pytest.raises(Exception):
+        wire.split_infer_request(data[:cut] if cut > 0 else data[:len(data) + cut])
