@@ -173,7 +173,8 @@ def _common_defines(mset: MaterialSet) -> dict[str, str]:
     g = mset.grid
     d = {"N_PHI": str(g.n_phi), "N_THETA": str(g.n_theta), "N_ALPHA": str(g.n_alpha),
          "N_BETA": str(g.n_beta), "BETA_SINE": str(int(g.beta_spacing == "sine")),
-         "HORIZON_THETA": _f32_literal(pm.horizon_limit(np.float32))}
+         "HORIZON_THETA": _f32_literal(pm.horizon_limit(np.float32)),
+         "THETA_MAX": _f32_literal(pm.THETA_MAX)}
     for name, value in colour.colour_model(mset.color_model).defines().items():
         d[name] = value if isinstance(value, str) else _f32_literal(value)
     # float pairs (hi + lo) for the kernel's exact products and comparisons

@@ -27,6 +27,10 @@ import numpy as np
 TWO_PI = 2.0 * np.pi
 HALF_PI = 0.5 * np.pi
 HORIZON_EPS = 1e-6  # theta up to pi/2 + 1e-6 (z down to -1e-6) still counts as grazing
+# theta above pi is no direction (most often degrees sent for radians): the row is invalid. The
+# limit is pi rounded to float32 (3.14159274, just above pi), so float32(pi) is valid, and the
+# float32 kernel and the float64 reference draw the line at the same number.
+THETA_MAX = float(np.float32(np.pi))
 POLE_EPS = 1e-7  # |projection of w_v on the xy plane| below this: view at the pole, phi_v = 0
 
 ANGLES = "angles"
@@ -134,7 +138,8 @@ def onion_from_coords(coords: np.ndarray, layout: str = ANGLES, dtype=np.float64
     u, v = x[:, 0], x[:, 1]
     if layout == ANGLES:
         ti, pi_, tv, pv = x[:, 2], x[:, 3], x[:, 4], x[:, 5]
-        valid &= (ti >= 0) & (tv >= 0)
+        theta_max = np.asarray(THETA_MAX, dtype)
+        valid &= (ti >= 0) & (tv >= 0) & (ti <= theta_max) & (tv <= theta_max)
         limit = horizon_limit(dtype)
         visible = valid & (ti <= limit) & (tv <= limit)
         ti = np.minimum(ti, half_pi)

@@ -44,7 +44,7 @@ def check_out(out: np.ndarray | None, n: int, dtype: np.dtype) -> np.ndarray | N
 
 class ReferenceEvaluator:
     """A `kernels.evaluator.Evaluator`, as the OpenCL one is. Invalid rows (NaN/Inf,
-    theta < 0) come back as NaN."""
+    theta outside [0, pi]) come back as NaN."""
 
     backend = "numpy"
 

@@ -144,9 +144,9 @@ _VALIDATE_ROWS = 1 << 14  # rows checked at a time: the temporaries stay in cach
 
 
 def validate_coords(x: np.ndarray, layout: str, rows: np.ndarray | None = None) -> None:
-    """Raise BadRequest naming the first bad row and column: non-finite values, theta < 0, a
-    zero direction vector (the rows the decode answers with NaN). `rows` maps rows of `x` back
-    to request rows (after a mask)."""
+    """Raise BadRequest naming the first bad row and column: non-finite values, theta outside
+    [0, pi], a zero direction vector (the rows the decode answers with NaN). `rows` maps rows
+    of `x` back to request rows (after a mask)."""
     for start in range(0, x.shape[0], _VALIDATE_ROWS):
         _validate_block(x[start:start + _VALIDATE_ROWS], layout, start, rows)
 
@@ -163,12 +163,13 @@ def _validate_block(x: np.ndarray, layout: str, start: int, rows: np.ndarray | N
         raise BadRequest(f"row {where(r)}, column {c} ({columns[c]}) is {x[r, c]}: "
                          "coordinates must be finite")
     if layout == pm.ANGLES:
+        theta_max = np.asarray(pm.THETA_MAX, x.dtype)
         for c in (2, 4):
-            neg = x[:, c] < 0
-            if neg.any():
-                r = int(np.argmax(neg))
+            outside = (x[:, c] < 0) | (x[:, c] > theta_max)
+            if outside.any():
+                r = int(np.argmax(outside))
                 raise BadRequest(f"row {where(r)}, column {c} ({columns[c]}) is "
-                                 f"{x[r, c]}: theta must be >= 0")
+                                 f"{x[r, c]}: theta must be in [0, pi]; angles are radians")
     else:
         # A row's 8 "nonzero" flags are the 8 bytes of one uint64: a vector is zero where its
         # three bytes are, one contiguous pass instead of six strided ones.

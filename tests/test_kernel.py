@@ -119,6 +119,26 @@ def test_below_horizon_rows_are_zero_and_invalid_rows_nan(case):
     assert (out[0] == 0).all() and np.isnan(out[1:3]).all() and np.isfinite(out[3]).all()
 
 
+def test_theta_beyond_pi_is_invalid_and_pi_is_below_the_horizon(case):
+    """Degrees sent for radians (theta = 30) are invalid rows, NaN in the kernel and the
+    reference alike, not a black (0) answer; theta up to float32(pi) stays a valid row below
+    the horizon."""
+    _, _, kernel, ref = case
+    pi32 = np.float32(np.pi)
+    above = np.nextafter(pi32, np.float32(np.inf))
+    c = random_coords(8, seed=4)
+    c[0, 2] = 30.0
+    c[1, 4] = 45.0
+    c[2, 2] = above
+    c[3, 4] = above
+    c[4, 2] = pi32
+    c[5, 4] = np.pi  # the float64 value, rounded to float32(pi) in the float32 array
+    for got in (kernel.evaluate("first", c), ref.evaluate("first", c)):
+        assert np.isnan(got[:4]).all()
+        assert (got[4:6] == 0).all()
+        assert np.isfinite(got[6:]).all()
+
+
 @pytest.mark.parametrize("rows", [0, 1, 7, 1_000_000])
 def test_batch_sizes(device, rows):
     mset = random_material_set(42, materials={"m": (64, 48)})

@@ -413,7 +413,7 @@ def test_horizon_rule_angles(dtype, column):
     else:
         thetas = np.array([np.pi / 2, np.nextafter(np.pi / 2, 4), np.pi / 2 + 5e-7,
                            limit - 1e-15, limit, limit + 1e-15, limit + 1e-9, np.pi / 2 + 2e-6,
-                           2.0, np.pi, 10.0])
+                           2.0, 3.0, np.pi])  # up to pi: valid
     coords = np.tile([0.4, 0.6, 0.7, 1.0, 0.8, 2.5], (len(thetas), 1))
     coords[:, column] = thetas
     q = onion(coords, dtype)

@@ -146,7 +146,10 @@ def test_materials_lists_everything(served):
      ["row 7", "column 3", "phi_i", "finite"]),
     (lambda h: post_raw(h, _with(random_coords(10), 2, 1, np.inf)), 400, ["row 2", "column 1"]),
     (lambda h: post_raw(h, _with(random_coords(10), 4, 4, -0.5)), 400,
-     ["row 4", "theta_v", ">= 0"]),
+     ["row 4", "theta_v", "[0, pi]"]),
+    # degrees sent for radians: no longer a black (0) answer below the horizon
+    (lambda h: post_raw(h, _with(random_coords(10), 6, 2, 30.0)), 400,
+     ["row 6, column 2 (theta_i) is 30.0", "[0, pi]", "radians"]),
     (lambda h: post_raw(h, np.zeros((2, 8), np.float32), layout="vectors"), 400,
      ["row 0", "zero vector"]),
     (lambda h: post_raw(h, random_coords(3), "nope"), 404, ["unknown material 'nope'", "first"]),

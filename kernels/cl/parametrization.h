@@ -2,7 +2,8 @@
  *
  * The function of kernels/parametrization.py; see there for why each form is the stable one.
  * Build-time defines: N_PHI, N_THETA, N_ALPHA, N_BETA, BETA_SINE, LAYOUT_VECTORS,
- * HORIZON_THETA (largest float theta not below the horizon), HORIZON_SLOPE2_HI/LO and
+ * HORIZON_THETA (largest float theta not below the horizon), THETA_MAX (largest valid theta:
+ * float32(pi)), HORIZON_SLOPE2_HI/LO and
  * POLE_SLOPE2_HI/LO (the eps^2 / (1 - eps^2) of the vectors layout's horizon and pole rules as
  * float pairs), PHI_SCALE_HI + PHI_SCALE_LO (N_PHI / 2pi as a float pair).
  */
@@ -23,7 +24,7 @@ typedef struct {
     floatV theta_v;     /* [0, pi/2] */
     floatV alpha;       /* [-pi/2, pi/2] */
     floatV beta_axis;   /* beta ("angle" spacing) or sin(beta) ("sine" spacing) */
-    intV valid;         /* finite, theta >= 0, non-zero vectors */
+    intV valid;         /* finite, theta in [0, pi], non-zero vectors */
     intV visible;       /* valid and not below the horizon */
 } onion_t;
 
@@ -217,7 +218,7 @@ inline void row_class(const floatV *x, intV *valid, intV *visible)
 {
     const floatV ti = x[2], tv = x[4];
     *valid = isfinite(x[0]) & isfinite(x[1]) & isfinite(ti) & isfinite(x[3]) & isfinite(tv)
-             & isfinite(x[5]) & (ti >= 0.0f) & (tv >= 0.0f);
+             & isfinite(x[5]) & (ti >= 0.0f) & (tv >= 0.0f) & (ti <= THETA_MAX) & (tv <= THETA_MAX);
     *visible = *valid & (ti <= HORIZON_THETA) & (tv <= HORIZON_THETA);
 }
 
