@@ -11,6 +11,7 @@ from typing import Any, Awaitable, Callable
 
 import grpc
 
+from mlvq.errors import MLVQError
 from mlvq.service import open_inference_pb2 as pb
 from mlvq.service import wire
 from mlvq.service.dataplane import DataPlane
@@ -185,15 +186,22 @@ async def start_grpc(dataplane: DataPlane) -> tuple[grpc.aio.Server, int]:
     limit = config.max_body_bytes
     # the HTTP port's limits, for gRPC's own connections: a connection that has not finished
     # its HTTP/2 handshake in header_timeout_s is closed, and at most max_connections are open
+    # gRPC core sets SO_REUSEPORT by default: a second server on a taken port then listened
+    # beside the first, and the kernel split the calls between two material sets at random
     server = grpc.aio.server(options=[
         ("grpc.max_receive_message_length", limit), ("grpc.max_send_message_length", limit),
         ("grpc.server_handshake_timeout_ms", int(config.header_timeout_s * 1000)),
-        ("grpc.max_allowed_incoming_connections", config.max_connections)])
+        ("grpc.max_allowed_incoming_connections", config.max_connections),
+        ("grpc.so_reuseport", 0)])
     servicer = Servicer(dataplane)
     handlers = {name: grpc.unary_unary_rpc_method_handler(
         _wrap(servicer, name), request_deserializer=_parser(req),
         response_serializer=resp.SerializeToString) for name, (req, resp) in _METHODS.items()}
     server.add_generic_rpc_handlers((grpc.method_handlers_generic_handler(SERVICE, handlers),))
-    port = server.add_insecure_port(f"{config.host}:{config.grpc_port}")
+    try:
+        port = server.add_insecure_port(f"{config.host}:{config.grpc_port}")
+    except RuntimeError:  # what gRPC raises for a port it cannot bind
+        raise MLVQError(f"cannot listen on {config.host}:{config.grpc_port} (--grpc-port): "
+                        "the port is in use or the address is not this machine's") from None
     await server.start()
     return server, port

@@ -1,11 +1,11 @@
 """Running the app: `serve` (blocking, what `mlvq serve` calls) and `ServerThread` (uvicorn on
 a background thread of this process, for tests and benchmarks).
 
-Both bind the HTTP socket first, so a port in use is one clear error before anything loads and
-"listening on" is only logged once the socket is bound, and both run uvicorn with the protocol
-class of http_limits.py (request-head deadline, body pauses, connection cap). `serve` loads the
-materials before uvicorn starts, so a file that cannot be served is one log line, and nothing
-left to serve one error line."""
+Both bind the HTTP socket first (and `serve` tries the gRPC port), so a port in use is one
+clear error before anything loads and "listening on" is only logged once the socket is bound,
+and both run uvicorn with the protocol class of http_limits.py (request-head deadline, body
+pauses, connection cap). `serve` loads the materials before uvicorn starts, so a file that
+cannot be served is one log line, and nothing left to serve one error line."""
 
 from __future__ import annotations
 
@@ -98,8 +98,9 @@ def connection_limits(config: ServiceConfig) -> tuple[ServiceConfig, HttpLimits]
     return dataclasses.replace(config, max_connections=limits.max_connections), limits
 
 
-def listen(host: str, port: int, backlog: int) -> socket.socket:
-    """The bound, listening HTTP socket; MLVQError with one line when it cannot be had."""
+def listen(host: str, port: int, backlog: int, flag: str = "") -> socket.socket:
+    """The bound, listening HTTP socket; MLVQError with one line (naming `flag`, the option
+    that gave the port, if given) when it cannot be had."""
     try:
         family, kind, proto, _, address = socket.getaddrinfo(
             host, port, type=socket.SOCK_STREAM, proto=socket.IPPROTO_TCP,
@@ -118,7 +119,16 @@ def listen(host: str, port: int, backlog: int) -> socket.socket:
     except OSError as exc:  # gaierror included; create_server adds the address to strerror
         reason = os.strerror(exc.errno) if isinstance(exc.errno, int) and exc.errno > 0 \
             and not isinstance(exc, socket.gaierror) else (exc.strerror or str(exc))
-        raise MLVQError(f"cannot listen on {host}:{port}: {reason}") from None
+        raise MLVQError(f"cannot listen on {host}:{port}{f' ({flag})' if flag else ''}: "
+                        f"{reason}") from None
+
+
+def check_grpc_port(config: ServiceConfig) -> None:
+    """A taken gRPC port is one line before anything loads, as the HTTP port is. gRPC's own
+    bind (without SO_REUSEPORT) refuses it too, but only once uvicorn starts, after the
+    materials have loaded, and with a traceback."""
+    if config.grpc_enabled and config.grpc_port:
+        listen(config.host, config.grpc_port, 1, "--grpc-port").close()
 
 
 def _uvicorn_config(app: Any, limits: HttpLimits) -> uvicorn.Config:
@@ -139,6 +149,7 @@ def serve(config: ServiceConfig) -> None:
     config = dataclasses.replace(config, port=sock.getsockname()[1])
     app = create_app(config)
     try:
+        check_grpc_port(config)
         app.state.core.load_materials()  # before uvicorn: a StartupError is one line, no traceback
     except BaseException:
         sock.close()

@@ -3,6 +3,7 @@ the packaged default material when no --material is given."""
 
 from __future__ import annotations
 
+import asyncio
 import os
 import signal
 import subprocess
@@ -106,3 +107,46 @@ def test_serve_rejects_a_broken_material_file(tmp_path):
                           capture_output=True, text=True, timeout=60)
     assert proc.returncode != 0
     assert "broken.mlvq" in proc.stdout + proc.stderr and "ZIP" in proc.stdout + proc.stderr
+
+
+def test_a_taken_grpc_port_is_refused_in_one_line(tmp_path):
+    """A second server on a gRPC port in use exits with one line, as for the HTTP port; it
+    used to listen beside the first (SO_REUSEPORT), which then got a share of the calls."""
+    path, _ = write_material_set(tmp_path)
+    first, _, grpc_port = start(["--material", str(path), "--backend", "numpy"])
+    try:
+        second = subprocess.run([sys.executable, "-m", "mlvq", "serve", "--backend", "numpy",
+                                 "--material", str(path), "--port", str(free_port()),
+                                 "--grpc-port", str(grpc_port)],
+                                capture_output=True, text=True, timeout=60)
+    finally:
+        stop(first)
+    assert second.returncode == 1
+    assert (second.stdout + second.stderr).strip() == \
+        f"mlvq serve: error: cannot listen on 127.0.0.1:{grpc_port} (--grpc-port): " \
+        "Address already in use"
+
+
+def test_grpc_does_not_share_a_port_with_another_grpc_server():
+    """gRPC's own bind refuses a port that another gRPC server holds with SO_REUSEPORT (the
+    case the check before start-up can miss: a port taken while the materials load)."""
+    import grpc
+
+    from mlvq.errors import MLVQError
+    from mlvq.service.config import ServiceConfig
+    from mlvq.service.core import Core
+    from mlvq.service.dataplane import DataPlane
+    from mlvq.service.grpc_server import start_grpc
+
+    async def run() -> None:
+        other = grpc.aio.server()  # gRPC's defaults: SO_REUSEPORT set
+        port = other.add_insecure_port("127.0.0.1:0")
+        await other.start()
+        try:
+            config = ServiceConfig(backend="numpy", grpc_port=port)
+            with pytest.raises(MLVQError, match=f"cannot listen on 127.0.0.1:{port} "
+                                                r"\(--grpc-port\)"):
+                await start_grpc(DataPlane(Core(config)))
+        finally:
+            await other.stop(None)
+    asyncio.run(run())
