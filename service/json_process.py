@@ -36,9 +36,13 @@ _lock = threading.Lock()
 
 
 def _die_with(parent: int) -> None:
-    """The parse process's initializer: end when the server ends, however it ends. Without
+    """The parse process's initializer: end when the server ends, however it ends, and not
+    before (no Ctrl-C of its own). Without
     this a killed server's parse process lives on, holding the server's stdout and stderr open
     (whoever waits for those pipes to close, a supervisor or a test, waits forever)."""
+    # Ctrl-C reaches the whole process group: the server ends this process as it shuts down,
+    # where a KeyboardInterrupt here printed a traceback from its idle wait
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     if sys.platform.startswith("linux"):
         PR_SET_PDEATHSIG = 1
         ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGKILL)

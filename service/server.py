@@ -15,6 +15,7 @@ import json
 import logging
 import os
 import queue
+import signal
 import socket
 import threading
 import time
@@ -148,6 +149,7 @@ def serve(config: ServiceConfig) -> None:
     sock = listen(config.host, config.port, limits.backlog)
     config = dataclasses.replace(config, port=sock.getsockname()[1])
     app = create_app(config)
+    signal.signal(signal.SIGTERM, _exit_on_sigterm)
     try:
         check_grpc_port(config)
         app.state.core.load_materials()  # before uvicorn: a StartupError is one line, no traceback
@@ -170,6 +172,14 @@ def serve(config: ServiceConfig) -> None:
                            _DroppingQueueHandler.dropped)
     if not server.started:
         raise SystemExit(1)  # start-up failed; uvicorn has logged why
+
+
+def _exit_on_sigterm(signum: int, frame: Any) -> None:
+    """uvicorn shuts down gracefully on SIGTERM, then raises it again once its own handler is
+    gone: exit then as after Ctrl-C (status 0, after `serve`'s clean-up). Killed by it, the
+    process skipped the JSON process's clean-up, and the resource tracker warned of leaked
+    semaphores."""
+    raise SystemExit(0)
 
 
 class ServerThread:

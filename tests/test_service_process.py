@@ -29,7 +29,8 @@ def start(args: list[str], env: dict[str, str] | None = None) -> tuple[subproces
         proc = subprocess.Popen([sys.executable, "-m", "mlvq", "serve", *args, "--port", str(port),
                                  "--grpc-port", str(grpc_port)],
                                 env={**os.environ, **(env or {})}, stdout=subprocess.PIPE,
-                                stderr=subprocess.STDOUT, text=True)
+                                stderr=subprocess.STDOUT, text=True,
+                                start_new_session=True)  # its own group, as a terminal's job
         deadline = time.monotonic() + 60
         while time.monotonic() < deadline and proc.poll() is None:
             try:
@@ -150,3 +151,24 @@ def test_grpc_does_not_share_a_port_with_another_grpc_server():
         finally:
             await other.stop(None)
     asyncio.run(run())
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["ctrl-c", "sigterm"])
+@pytest.mark.parametrize("to", ["group", "server"])
+def test_a_signal_stops_the_server_quietly(tmp_path, sig, to):
+    """Ctrl-C (SIGINT to the whole process group, as a terminal sends it) or SIGTERM (to the
+    group, as systemd, or to the server alone, as `docker stop`): a graceful stop with status 0,
+    no traceback from the spawned JSON process, no leaked-semaphore warning."""
+    path, _ = write_material_set(tmp_path)
+    proc, port, _ = start(["--material", str(path), "--backend", "numpy"])
+    big = {"material": "first", "coords": random_coords(30_000).tolist()}  # the JSON process
+    assert httpx.post(f"http://127.0.0.1:{port}/evaluate", json=big, timeout=60).status_code == 200
+    (os.killpg if to == "group" else os.kill)(proc.pid, sig)
+    try:
+        output = proc.communicate(timeout=30)[0]
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        raise AssertionError(f"not stopped within 30 s:\n{proc.communicate()[0]}") from None
+    assert proc.returncode == 0, output
+    assert "Traceback" not in output and "leaked semaphore" not in output, output
+    assert "device worker stopped" in output
