@@ -31,6 +31,7 @@ from mlvq.kernels.calibration import choose_quality
 from mlvq.kernels.presets import Preset, float16_codebooks, get_preset
 from mlvq.kernels.reference import check_mask, check_out
 from mlvq.materialset import MaterialSet
+from mlvq.testing import random_coords
 
 logger = logging.getLogger(__name__)
 
@@ -352,11 +353,16 @@ class OpenCLEvaluator:
         return min(self.device.max_alloc // (4 * pm.LAYOUT_WIDTH[layout]), (1 << 31) // 16)
 
     def prepare(self, quality: str = "standard", layout: str = pm.ANGLES) -> None:
-        """Build the kernel for (quality, layout), and upload its layout, ahead of the first
-        request."""
+        """Build the kernel for (quality, layout), upload its layout, and launch it once, on a
+        work-group of rows half below the horizon (both passes of the compaction), ahead of
+        the first request: a CPU driver (PoCL) compiles a kernel for its work-group size at
+        its first launch, 1.5 s on a cold cache, which fell on the first request."""
         preset = get_preset(quality)
         self._kernel(preset, layout)
         self._resident(preset.compact)
+        rows = random_coords(self.rows_per_item * self.local_size, layout=layout,
+                             below_horizon=0.5)
+        self.evaluate(next(iter(self._placed)), rows, preset.name, layout)
 
     def defines(self, quality: str = "standard", layout: str = pm.ANGLES) -> dict[str, str]:
         """The build-time defines of the kernel for (quality, layout) on this set."""

@@ -20,7 +20,8 @@ Routes: POST /evaluate?material=NAME[&quality=PRESET|auto[&max_error=E]][&layout
 GET /materials, GET /metrics, and the Open Inference Protocol (KServe v2): /v2,
 /v2/health/{live,ready}, /v2/models/NAME[/ready|/stats|/infer], /v2/repository/...,
 /v2/systemsharedmemory/... (loopback clients), and gRPC inference.GRPCInferenceService on
---grpc-port. Material sets upload to the device on their first request (--preload: at start)."""
+--grpc-port. Readiness waits until every material set is calibrated and its kernels built;
+sets upload to the device again on their first request (--preload: they stay from the start)."""
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:

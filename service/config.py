@@ -102,8 +102,9 @@ HELP: dict[str, str] = {
     "allow_repository_writes": "let the repository API load uploaded files and unload sets "
                                "without a --token (refused otherwise)",
     "strict": "exit at start-up if any --material cannot be served (default: serve the rest)",
-    "preload": "upload every material set to the device at start-up (default: on its first "
-               "request; readiness is proven by a small probe either way)",
+    "preload": "keep every material set on the device from start-up (default: each is "
+               "calibrated and its kernels built before readiness either way, then uploaded "
+               "again on its first request)",
 }
 
 

@@ -46,15 +46,15 @@ class Core:
     # -- life cycle ---------------------------------------------------------------------------
     def start(self) -> None:
         """Register the configured material sets (unless `load_materials` did), start the
-        device worker and run the readiness probe. A set is uploaded on its first request, or
-        here with --preload."""
+        device worker, warm every set up (calibrated, kernels built; kept on the device with
+        --preload, else uploaded again on its first request) and run the readiness probe:
+        ready means a request is answered at its usual speed, `auto` included."""
         if not self.registry.sets():
             self.load_materials()
         self.worker.start()
-        if self.config.preload:
-            for lset in self.registry.sets():
-                self.worker.make_resident(lset)
-        self.worker.control(self._probe)  # after any uploads and kernel builds
+        for lset in self.registry.sets():
+            self.worker.warm_up(lset, keep=self.config.preload)
+        self.worker.control(self._probe)  # after the warm-ups: readiness waits for them
 
     def load_materials(self) -> None:
         """Validate and register every --material file (a folder: its .mlvq files; none: the
@@ -97,8 +97,10 @@ class Core:
         return self.worker.alive
 
     def _added(self, lset: LoadedSet) -> None:
-        if self.ready and self.config.preload:  # at start-up, `start` uploads them
-            self.worker.make_resident(lset)
+        """A set loaded through the repository: warmed up on its first request (before: at
+        start-up, by `start`), or now with --preload."""
+        if self.ready and self.config.preload:
+            self.worker.warm_up(lset, keep=True)
 
     def _removed(self, lset: LoadedSet) -> None:
         self.worker.release(lset)

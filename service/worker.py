@@ -138,8 +138,17 @@ class DeviceWorker:
     def alive(self) -> bool:
         return self._thread.is_alive() and not self._stopping
 
-    def make_resident(self, lset: LoadedSet) -> None:
-        self.control(lambda: self._ensure_resident(lset))
+    def warm_up(self, lset: LoadedSet, keep: bool) -> None:
+        """Upload and calibrate `lset` (building every preset's kernel: most of a first
+        request's time, 10 s on a cold PoCL cache), then release it unless `keep`. The built
+        kernels stay with the device, so its first request later costs an upload."""
+        def task() -> None:
+            if lset.unloaded:
+                return
+            self._ensure_resident(lset)
+            if not keep:
+                self._release(lset)
+        self.control(task)
 
     def release(self, lset: LoadedSet) -> None:
         self.control(lambda: self._release(lset))
@@ -316,8 +325,11 @@ class DeviceWorker:
             # calibration prepared every preset: keep only what requests have asked for
             for quality in PRESETS:
                 ev.forget(quality)
-        if self.config.quality != AUTO:
-            ev.prepare(self.config.quality, pm.ANGLES)
+        default = self.config.quality if self.config.quality != AUTO else \
+            lset.calibration.resolve() if lset.calibration is not None else None
+        if default is not None:  # what requests that name no quality use, in both layouts
+            for layout in pm.LAYOUT_COLUMNS:
+                ev.prepare(default, layout)
         lset.resident_bytes = ev.resident_bytes
         logger.info("material set %s resident: %d bytes in %.1f ms", lset.name,
                     lset.resident_bytes, 1000 * (time.perf_counter() - t0))

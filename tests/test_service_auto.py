@@ -29,11 +29,13 @@ def _rgb(r: httpx.Response) -> np.ndarray:
     return np.frombuffer(r.content, np.float32).reshape(-1, 3)
 
 
-def test_calibration_is_reported_once_the_set_is_resident(served):
+def test_calibration_is_reported_once_ready(served):
+    """Readiness waits for each set's calibration: the first request, `auto` or not, is not
+    the one that pays for it (it took 7-10 s on a cold PoCL cache)."""
     _, http = served
-    assert http.get("/materials").json()["materials"][0]["calibration"] is None  # not uploaded
-    _rgb(http.post("/evaluate?material=first", content=random_coords(3).tobytes()))
-    cal = {m["name"]: m["calibration"] for m in http.get("/materials").json()["materials"]}
+    materials = http.get("/materials").json()["materials"]
+    assert not any(m["resident"] for m in materials)  # uploaded again on first use
+    cal = {m["name"]: m["calibration"] for m in materials}
     assert cal["first"] == cal["second"]  # one calibration per set
     presets = cal["first"]["presets"]
     assert set(presets) == {"standard", "full", "fast", "half"}

@@ -181,6 +181,45 @@ def test_ready_means_the_probe_evaluated_correctly(tmp_path):
     assert not asyncio.run(ready_after_start(wrong=True))
 
 
+def test_ready_waits_for_each_sets_calibration(tmp_path, monkeypatch):
+    """Ready means a request is answered at its usual speed: not before every configured set
+    is calibrated (its kernels built), so no first request waits for that. A calibration held
+    up holds readiness; once it is done the server is ready, with the set's calibration known
+    and the set not kept on the device (no --preload)."""
+    from mlvq.service import worker
+
+    path, _ = write_material_set(tmp_path)
+    release = threading.Event()
+    measure = worker.calibration
+
+    def slow_calibration(ev):
+        assert release.wait(30)
+        return measure(ev)
+    monkeypatch.setattr(worker, "calibration", slow_calibration)
+
+    async def run() -> None:
+        core = Core(ServiceConfig(materials=[str(path)], backend="numpy"))
+        core.start()
+        try:
+            await asyncio.sleep(0.5)
+            assert not core.ready
+            lset = core.registry.sets()[0]
+            assert lset.calibration is None
+            release.set()
+            for _ in range(600):
+                if core.ready:
+                    break
+                await asyncio.sleep(0.05)
+            assert core.ready and lset.calibration is not None and lset.evaluator is None
+            answer = await core.evaluate(wire.query(random_coords(4), material="first",
+                                                    quality="auto"))
+            assert answer.quality in lset.calibration.presets
+        finally:
+            release.set()
+            core.stop()
+    asyncio.run(run())
+
+
 # -- /docs ----------------------------------------------------------------------------------------
 
 def test_openapi_describes_evaluate_so_try_it_out_works(served):
