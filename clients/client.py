@@ -139,16 +139,21 @@ class _Base:
         return params
 
     def _settle(self, attempt: int, url: str, rows: int, response: httpx.Response | None,
-                failure: Exception | None) -> tuple[_Part | None, float]:
+                failure: Exception | None, started: float) -> tuple[_Part | None, float]:
         """One try, decided for the sync and async loops alike: (the rows, 0), or (None, the
-        wait before the next try); the last try's error, or one not worth retrying, is raised."""
+        wait before the next try); the last try's error, saying how many tries over how long
+        since `started` (time.monotonic), or one not worth retrying, is raised. Each retry is
+        a warning: a client retrying a dead server was silent for 8-11 s."""
         outcome = self._outcome(url, rows, response, failure)
         if not isinstance(outcome, EvaluateError):
             return outcome, 0.0
+        tries = attempt + 1
         if attempt >= self.retries:
-            raise outcome
+            raise EvaluateError(outcome.status, f"{outcome.message} (gave up after {tries} "
+                                f"attempts over {time.monotonic() - started:.1f} s)")
         delay = self._delay(attempt, response)
-        logger.info("retrying %d rows in %.3f s after: %s", rows, delay, outcome)
+        logger.warning("attempt %d of %d failed, retrying %d rows in %.2f s: %s", tries,
+                       self.retries + 1, rows, delay, outcome)
         return None, delay
 
     def _delay(self, attempt: int, response: httpx.Response | None) -> float:
@@ -246,13 +251,15 @@ class Client(_Base):
 
     def _send(self, params: dict[str, str], chunk: np.ndarray) -> _Part:
         body = chunk.tobytes()
+        started = time.monotonic()
         for attempt, url in self._attempts():
             response = failure = None
             try:
                 response = self.http.post(url, params=params, content=body, headers=RAW)
             except httpx.TransportError as exc:
                 failure = exc
-            part, delay = self._settle(attempt, url, chunk.shape[0], response, failure)
+            part, delay = self._settle(attempt, url, chunk.shape[0], response, failure,
+                                       started)
             if part is not None:
                 return part
             time.sleep(delay)
@@ -301,13 +308,15 @@ class AsyncClient(_Base):
 
     async def _send(self, params: dict[str, str], chunk: np.ndarray) -> _Part:
         body = chunk.tobytes()
+        started = time.monotonic()
         for attempt, url in self._attempts():
             response = failure = None
             try:
                 response = await self.http.post(url, params=params, content=body, headers=RAW)
             except httpx.TransportError as exc:
                 failure = exc
-            part, delay = self._settle(attempt, url, chunk.shape[0], response, failure)
+            part, delay = self._settle(attempt, url, chunk.shape[0], response, failure,
+                                       started)
             if part is not None:
                 return part
             await asyncio.sleep(delay)

@@ -4,6 +4,7 @@ lost connections, spreading over several URLs, errors, and the command line."""
 from __future__ import annotations
 
 import asyncio
+import logging
 import socket
 import subprocess
 import sys
@@ -142,13 +143,19 @@ def test_retries_on_503_and_connection_loss():
     assert farm.hits == ["a"] * 4
 
 
-def test_gives_up_after_the_retries():
+def test_gives_up_after_the_retries_and_says_so(caplog):
+    """Each retry is a warning (shown by the default log level), and the final error says how
+    many attempts were made over how long."""
+    caplog.set_level(logging.WARNING, logger="mlvq.clients.client")
     farm = Scripted({"a": ["always"]})
     with Client("http://a", transport=httpx.MockTransport(farm), retries=2,
                 backoff_s=0.001) as client:
-        with pytest.raises(EvaluateError, match="connection refused"):
+        with pytest.raises(EvaluateError, match=r"connection refused.*gave up after 3 attempts "
+                                                r"over \d+\.\d s"):
             client.evaluate("first", random_coords(3))
     assert len(farm.hits) == 3
+    warnings = [r.getMessage() for r in caplog.records if r.levelno == logging.WARNING]
+    assert len(warnings) == 2 and warnings[0].startswith("attempt 1 of 3 failed, retrying 3 rows")
 
 
 def test_spreads_over_servers_and_fails_over():
