@@ -143,7 +143,7 @@ def save_npz(btf: BTF, path: str | Path) -> None:
                         info=np.array(json.dumps(btf.info)))
 
 
-def _read_member(path: str | Path, member: str, progress: bool) -> np.ndarray:
+def _read_member(path: str | Path, member: str, progress: bool | str) -> np.ndarray:
     """One array of an .npz, streamed into place with a progress bar (np.load holds no more
     than the array either, but says nothing while it inflates a gigabyte)."""
     import zipfile
@@ -170,7 +170,7 @@ def _read_member(path: str | Path, member: str, progress: bool) -> np.ndarray:
     return out
 
 
-def load_npz(path: str | Path, progress: bool = False) -> BTF:
+def load_npz(path: str | Path, progress: bool | str = False) -> BTF:
     try:
         with np.load(path, allow_pickle=False) as z:
             if "images" not in z:

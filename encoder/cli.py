@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from mlvq.encoder.btf import BTF, product_sampling, ring_directions, save_npz
+from mlvq.encoder.progress import LINE_SECONDS, MODES, bar, mode
 from mlvq.encoder.compress import DEFAULT_GRID, DEFAULT_QUALITY, MANTISSA_BITS, RESAMPLE_MODES, \
     Settings, Thresholds, compress_btfs, default_color_model
 from mlvq.errors import InvalidInput
@@ -57,7 +58,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="errors at the measured directions and at held-out ones (a synthetic "
                    "source is shaded at random pairs; a measured one is compressed once more "
                    "without a random 10%% of its directions), stored in the header")
-    c.add_argument("--no-progress", action="store_true", help="no progress bars")
+    c.add_argument("--progress", choices=MODES, default="auto",
+                   help="bar: progress bars with the time left; lines: a plain line per stage "
+                   f"every {LINE_SECONDS:.0f} s and when it ends, for logs; off: none; auto "
+                   "(default): bars on a terminal, lines otherwise")
+    c.add_argument("--no-progress", action="store_true", help="the same as --progress off")
     c.set_defaults(func=cmd_compress)
 
     m = subparsers.add_parser("metrics", help="error of a .mlvq against its source BTFs",
@@ -101,6 +106,13 @@ def add_encoder_options(c: argparse.ArgumentParser) -> None:
                    "most 2^-11; 23 keeps float32)")
 
 
+def progress_mode(args: argparse.Namespace) -> str:
+    """--progress (auto resolved on stderr); --no-progress, or a command without either: off."""
+    if getattr(args, "no_progress", False):
+        return "off"
+    return mode(getattr(args, "progress", "off"))
+
+
 def settings_from(args: argparse.Namespace, btfs: list[BTF]) -> Settings:
     try:
         n = [int(v) for v in args.grid.split(",")]
@@ -126,7 +138,7 @@ def settings_from(args: argparse.Namespace, btfs: list[BTF]) -> Settings:
     if not 1 <= bits <= 23:
         raise InvalidInput(f"--mantissa-bits must be an integer from 1 to 23, got {bits}")
     return Settings(grid=grid, color_model=model, thresholds=th,
-                    progress=not getattr(args, "no_progress", True) and sys.stderr.isatty(),
+                    progress=progress_mode(args),
                     resample=getattr(args, "resample", "fit"), penalty=penalty,
                     mantissa_bits=bits)
 
@@ -154,7 +166,7 @@ def _crop(spec: str | None) -> tuple[int, int] | None:
 
 
 def _load_all(pairs: list[tuple[str, Path]], crop: tuple[int, int] | None = None,
-              progress: bool = False) -> dict[str, BTF]:
+              progress: bool | str = False) -> dict[str, BTF]:
     from mlvq.encoder.readers import load_btf
 
     btfs: dict[str, BTF] = {}
@@ -178,7 +190,6 @@ def _write(path: Path, write) -> None:
 
 
 def cmd_compress(args: argparse.Namespace) -> int:
-    from mlvq.encoder.progress import bar
     from mlvq.ratio import compression_ratio, format_ratio
 
     pairs = _parse_materials(args.material)
@@ -191,32 +202,44 @@ def cmd_compress(args: argparse.Namespace) -> int:
         raise InvalidInput("nothing to compress: give IN and/or -m NAME=PATH")
     crop = _crop(args.crop)
     settings_from(args, [])  # a bad option fails before a big set is read
-    progress = not args.no_progress and sys.stderr.isatty()
+    progress = progress_mode(args)
+    seconds = {}  # the summary line's stages, which add up to the command's time
+    t = time.perf_counter()
     btfs = _load_all(pairs, crop, progress)
     settings = settings_from(args, list(btfs.values()))
     source = sum(b.source_bytes() for b in btfs.values())
     settings = replace(settings, progress=progress, max_bytes=source)
-    t0 = time.perf_counter()
+    seconds["reading"], t = _lap(t)
     mset = compress_btfs(btfs, settings, {"command": "mlvq compress"})
-    seconds = time.perf_counter() - t0
+    seconds["compress"], t = _lap(t)
     if args.metrics:
         from mlvq.encoder.metrics import generalisation
 
         mset.info["errors"] = {n: generalisation(mset, n, b, settings) for n, b in btfs.items()}
+        seconds["metrics"], t = _lap(t)
     with bar("writing", 1, progress, unit="file") as meter:
         _write(args.output, mset.write)
         meter.update()
+    seconds["writing"], t = _lap(t)
     size = args.output.stat().st_size
     texels = sum(b.width * b.height for b in btfs.values())
+    stages = ", ".join(f"{stage} {s:.1f} s" for stage, s in seconds.items())
     print(f"wrote {args.output}: {len(btfs)} material(s), {size} bytes, ratio "
-          f"{format_ratio(compression_ratio(source, size))} against {source} source bytes, {seconds:.1f} s "
-          f"({1e6 * seconds / texels:.0f} us/texel)")
+          f"{format_ratio(compression_ratio(source, size))} against {source} source bytes, "
+          f"{sum(seconds.values()):.1f} s ({stages}; compress "
+          f"{1e6 * seconds['compress'] / texels:.0f} us/texel)")
     for name, err in mset.info.get("errors", {}).items():
         for where in ("measured", "heldout"):
             e = err[where]
             print(f"  {name} at {e['what']}: PSNR {e['psnr_db']:.2f} dB, RMSE {e['rmse']:.4g}, "
                   f"Delta E 2000 mean {e['delta_e2000_mean']:.2f}")
     return 0
+
+
+def _lap(start: float) -> tuple[float, float]:
+    """(seconds since `start`, now)."""
+    now = time.perf_counter()
+    return now - start, now
 
 
 def _directions(path: Path | None) -> tuple[np.ndarray, np.ndarray]:

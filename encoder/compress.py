@@ -90,7 +90,7 @@ class Settings:
     thresholds: Thresholds = field(default_factory=lambda: Thresholds.from_quality(DEFAULT_QUALITY,
                                                                                    "ycbcr"))
     chunk: int = 1024
-    progress: bool = False
+    progress: bool | str = False  # a mode of encoder/progress.py
     resample: str = "fit"          # or "sample" (barycentric, for comparison)
     penalty: float | None = None   # the fit's Laplacian weight; None: chosen on held-out directions
     block: int = 512               # texels resampled and inserted at a time

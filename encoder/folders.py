@@ -45,7 +45,7 @@ def parse_name(relative: Path) -> tuple[float, float, float, float] | None:
 
 
 def read_folder(folder: str | Path, crop: tuple[int, int] | None = None,
-                name: str | None = None, progress: bool = False) -> BTF:
+                name: str | None = None, progress: bool | str = False) -> BTF:
     """Every image below `folder` whose path carries the four tokens; a full light x view
     product is required so that a missing image is an error, not a silent hole."""
     folder = Path(folder)

@@ -12,7 +12,7 @@ from mlvq.errors import InvalidInput
 
 
 def load_btf(path: str | Path, crop: tuple[int, int] | None = None,
-             name: str | None = None, progress: bool = False) -> BTF:
+             name: str | None = None, progress: bool | str = False) -> BTF:
     path = Path(path)
     if path.is_dir():
         return read_folder(path, crop, name, progress)

@@ -143,7 +143,7 @@ class Resampler:
     decode, penalty chosen on held-out directions unless given) or "sample" (barycentric)."""
 
     def __init__(self, btf: BTF, grid: Grid, mode: str = "fit", penalty: float | None = None,
-                 progress: bool = False):
+                 progress: bool | str = False):
         if mode not in RESAMPLE_MODES:
             raise InvalidInput(f"unknown resampling {mode!r} (one of: {', '.join(RESAMPLE_MODES)})")
         self.grid, self.mode = grid, mode
@@ -178,7 +178,7 @@ class Resampler:
         return np.ascontiguousarray(out.transpose(4, 0, 1, 2, 3, 5))
 
     def blocks(self, btf: BTF, scale: float = 1.0, size: int = BLOCK_TEXELS,
-               progress: bool = False):
+               progress: bool | str = False):
         """Grid values of every texel divided by `scale`, `size` texels at a time."""
         texels = btf.height * btf.width
         with bar("resample", texels, progress) as meter:
