@@ -373,7 +373,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     add_command(subparsers, "render", "render a scene of BTF materials to OpenEXR or PNG",
-                add_arguments, run, __doc__)
+                add_arguments, run,
+                __doc__.replace("PROGRESS_ROWS", f"{PROGRESS_ROWS:,}"))
 
 
 def open_backend(args: argparse.Namespace) -> Backend:
