@@ -11,7 +11,7 @@ value at unmeasured directions.
 
 The default quality is held to a target on the default material (`weave`, 32^2 texels, the Bonn
 81 x 81 directions, whose fitted floor is near 40 dB): at least 34 dB at the measured directions
-and 31 dB at held-out pairs, at 1:40 or better. The run prints whether it holds, beside the
+and 31 dB at unseen pairs, at 1:40 or better. The run prints whether it holds, beside the
 floor; on materials whose floor is under the target (`bumps`, `tiles`) it cannot.
 
 `--sizes 64,128,256` adds the default compress at those texture sizes, each in a fresh process
@@ -38,8 +38,8 @@ from mlvq.encoder.btf import BTF
 from mlvq.encoder.compress import DEFAULT_GRID, DEFAULT_QUALITY, Compressor, Settings, Thresholds, \
     compress_btfs, rgb_scale_for
 from mlvq.encoder.fit import decode_weights
-from mlvq.encoder.metrics import errors, heldout_set, material_errors, sample_pairs, \
-    synthetic_heldout_errors
+from mlvq.encoder.metrics import errors, unseen_set, material_errors, sample_pairs, \
+    unseen_pair_errors
 from mlvq.encoder.resample import Resampler
 from mlvq.encoder.synth import KINDS, synthesize
 from mlvq.ratio import compression_ratio, file_bytes
@@ -48,10 +48,10 @@ log = logging.getLogger(__name__)
 
 KIND, SIZE, SEED = "weave", 32, 0   # a height field with parallax, masking and cast shadows
 QUALITIES = (0.25, 0.5, 0.75)   # --quality 1 adds the near-lossless point (2 min more)
-# the default quality's target on KIND at SIZE: (measured dB, held-out dB, ratio)
+# the default quality's target on KIND at SIZE: (measured dB, unseen-pair dB, ratio)
 TARGET = (34.0, 31.0, 40.0)
 SAMPLES = 200_000
-HELDOUT_PAIRS = 2000
+UNSEEN_PAIRS = 2000
 HAVRAN = "1:233-1:2040"          # Havran, Filip, Myszkowski 2010, 256^2-texel Bonn BTFs
 
 
@@ -72,11 +72,11 @@ def svd_baseline(btf: BTF, budget: int, samples: tuple[np.ndarray, np.ndarray]) 
 
 
 def _floor(btf: BTF, values: np.ndarray, fresh: BTF) -> dict:
-    """Errors of the grid values decoded directly (no codebooks), measured and held out."""
+    """Errors of the grid values decoded directly (no codebooks), measured and at unseen pairs."""
     grid = DEFAULT_GRID
     flat = values.reshape(len(values), -1, 3).transpose(1, 0, 2).reshape(-1, len(values) * 3)
     out = {}
-    for what, src in (("mlvq", btf), ("heldout", fresh)):
+    for what, src in (("mlvq", btf), ("unseen", fresh)):
         dec = decode_weights(src.light, src.view, grid).decode(flat)
         ref = src.images.reshape(src.n_directions, -1)
         out[what] = errors(ref.reshape(-1, 3), dec.reshape(-1, 3), btf.hdr)
@@ -84,7 +84,7 @@ def _floor(btf: BTF, values: np.ndarray, fresh: BTF) -> dict:
 
 
 def _print(row: dict) -> None:
-    m, h = row["mlvq"], row["heldout"]
+    m, h = row["mlvq"], row["unseen"]
     if row["setting"] == "floor":
         head = f"{row['resample']:<6} {'floor':<7} {'(grid values, no VQ)':>17}"
         tail = ""
@@ -106,19 +106,19 @@ def default_target(rows: list[dict]) -> dict | None:
         return None
     db, held_db, ratio = TARGET
     return {"quality": DEFAULT_QUALITY, "psnr_db": point["mlvq"]["psnr_db"],
-            "heldout_psnr_db": point["heldout"]["psnr_db"], "ratio": point["ratio"],
-            "floor_db": floor["mlvq"]["psnr_db"], "heldout_floor_db": floor["heldout"]["psnr_db"],
-            "target": {"psnr_db": db, "heldout_psnr_db": held_db, "ratio": ratio},
-            "met": bool(point["mlvq"]["psnr_db"] >= db and point["heldout"]["psnr_db"] >= held_db
+            "unseen_psnr_db": point["unseen"]["psnr_db"], "ratio": point["ratio"],
+            "floor_db": floor["mlvq"]["psnr_db"], "unseen_floor_db": floor["unseen"]["psnr_db"],
+            "target": {"psnr_db": db, "unseen_psnr_db": held_db, "ratio": ratio},
+            "met": bool(point["mlvq"]["psnr_db"] >= db and point["unseen"]["psnr_db"] >= held_db
                         and point["ratio"] >= ratio)}
 
 
 def _print_target(t: dict, kind: str, size: int) -> None:
     want = t["target"]
     print(f"default quality {t['quality']:g}: {t['psnr_db']:.2f} dB measured, "
-          f"{t['heldout_psnr_db']:.2f} dB held out, 1:{t['ratio']:.0f} (floor {t['floor_db']:.2f} "
-          f"/ {t['heldout_floor_db']:.2f} dB); target >= {want['psnr_db']:g} / "
-          f">= {want['heldout_psnr_db']:g} dB at 1:{want['ratio']:.0f} or better: "
+          f"{t['unseen_psnr_db']:.2f} dB at unseen pairs, 1:{t['ratio']:.0f} (floor {t['floor_db']:.2f} "
+          f"/ {t['unseen_floor_db']:.2f} dB); target >= {want['psnr_db']:g} / "
+          f">= {want['unseen_psnr_db']:g} dB at 1:{want['ratio']:.0f} or better: "
           f"{'met' if t['met'] else 'not met'}"
           + ("" if (kind, size) == (KIND, SIZE) else f" (the target is set on {KIND} at {SIZE}^2)"),
           flush=True)
@@ -128,13 +128,13 @@ def run(size: int = SIZE, qualities=QUALITIES, samples: int = SAMPLES,
         modes=("fit", "sample"), kind: str = KIND) -> dict:
     grid, model = DEFAULT_GRID, "ycbcr"
     btf = synthesize(kind, size, SEED, name=f"{kind}-ldr")
-    held = heldout_set(btf, HELDOUT_PAIRS)         # shaded once, shared by every row
+    held = unseen_set(btf, UNSEEN_PAIRS)         # shaded once, shared by every row
     fresh = held[0]
     pairs = sample_pairs(btf, samples)
     print(f"rate-distortion: {kind} (8-bit sRGB), {size}^2 texels, {btf.n_directions} measured "
-          f"directions, {fresh.n_directions} held-out pairs, grid {grid.to_json()}")
+          f"directions, {fresh.n_directions} unseen pairs (shaded afresh), grid {grid.to_json()}")
     print(f"{'resample':<6} {'setting':<7} {'bytes':>9} {'ratio':>7} {'PSNR':>6} {'dE00':>5} "
-          f"{'hPSNR':>6} {'hdE00':>5} {'sec':>6} | {'SVD k':>5} {'PSNR':>6} {'dE00':>5}",
+          f"{'uPSNR':>6} {'udE00':>5} {'sec':>6} | {'SVD k':>5} {'PSNR':>6} {'dE00':>5}",
           flush=True)
     rows, target = [], None
     for mode in modes:
@@ -159,7 +159,7 @@ def run(size: int = SIZE, qualities=QUALITIES, samples: int = SAMPLES,
                    "bytes": nbytes, "source_bytes": btf.source_bytes(),
                    "ratio": compression_ratio(btf.source_bytes(), nbytes),
                    "mlvq": material_errors(mset, btf.name, btf, samples),
-                   "heldout": synthetic_heldout_errors(mset, btf.name, btf, held=held),
+                   "unseen": unseen_pair_errors(mset, btf.name, btf, held=held),
                    "seconds": seconds, "entries": comp.stats[btf.name]["new_entries"],
                    "svd": svd_baseline(btf, nbytes, pairs)}
             rows.append(row)
@@ -182,7 +182,7 @@ def _scale_point(kind: str, size: int, quality: float, out) -> None:
     out.put({"kind": kind, "size": size, "quality": quality, "bytes": nbytes, "seconds": seconds,
              "ratio": compression_ratio(btf.source_bytes(), nbytes),
              "measured": material_errors(mset, btf.name, btf, SAMPLES),
-             "heldout": synthetic_heldout_errors(mset, btf.name, btf),
+             "unseen": unseen_pair_errors(mset, btf.name, btf),
              "peak_rss_mb": peak_rss_mb()})
 
 
@@ -200,7 +200,7 @@ def _result(queue, proc, size: int) -> dict:
 def run_sizes(sizes: list[int], quality: float = DEFAULT_QUALITY, kind: str = KIND) -> list[dict]:
     print(f"texture size: default compress (fit, quality {quality:g}), {kind}; Havran et al. "
           f"report {HAVRAN} at 256^2")
-    print(f"{'texels':>8} {'bytes':>10} {'ratio':>8} {'PSNR':>6} {'hPSNR':>6} {'sec':>7} "
+    print(f"{'texels':>8} {'bytes':>10} {'ratio':>8} {'PSNR':>6} {'uPSNR':>6} {'sec':>7} "
           f"{'peak RSS MB':>11}", flush=True)
     ctx = multiprocessing.get_context("spawn")
     rows = []
@@ -212,7 +212,7 @@ def run_sizes(sizes: list[int], quality: float = DEFAULT_QUALITY, kind: str = KI
         proc.join()
         rows.append(row)
         print(f"{size:>5}^2 {row['bytes']:>10} {'1:%.0f' % row['ratio']:>8} "
-              f"{row['measured']['psnr_db']:>6.2f} {row['heldout']['psnr_db']:>6.2f} "
+              f"{row['measured']['psnr_db']:>6.2f} {row['unseen']['psnr_db']:>6.2f} "
               f"{row['seconds']:>7.0f} {row['peak_rss_mb']:>11.0f}", flush=True)
     return rows
 
@@ -231,8 +231,8 @@ def plot(result: dict, path: Path) -> None:
         ratio = [r["ratio"] for r in rows]
         ax.plot(ratio, [r["mlvq"]["psnr_db"] for r in rows], "o-", color=f"C{i}",
                 label=f"{mode}, measured")
-        ax.plot(ratio, [r["heldout"]["psnr_db"] for r in rows], "s--", color=f"C{i}",
-                label=f"{mode}, held out")
+        ax.plot(ratio, [r["unseen"]["psnr_db"] for r in rows], "s--", color=f"C{i}",
+                label=f"{mode}, unseen pairs")
         if mode == "fit":
             ax.plot(ratio, [r["svd"]["psnr_db"] for r in rows], "x:", color="k",
                     label="SVD, same bytes, measured")

@@ -55,9 +55,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     add_encoder_options(c)
     c.add_argument("--crop", metavar="WxH", help="use only the top-left W x H texels")
     c.add_argument("--metrics", action="store_true",
-                   help="errors at the measured directions and at held-out ones (a synthetic "
-                   "source is shaded at random pairs; a measured one is compressed once more "
-                   "without a random 10%% of its directions), stored in the header")
+                   help="errors at the measured directions and at ones the encoder never saw, "
+                   "stored in the header: a synthetic source at unseen pairs (shaded afresh at "
+                   "random pairs, key 'unseen'), a measured one at held-out directions (compressed "
+                   "once more without a seeded 10%% of its directions, key 'heldout')")
     c.add_argument("--progress", choices=MODES, default="auto",
                    help="bar: progress bars with the time left; lines: a plain line per stage "
                    f"every {LINE_SECONDS:.0f} s and when it ends, for logs; off: none; auto "
@@ -229,7 +230,7 @@ def cmd_compress(args: argparse.Namespace) -> int:
           f"{sum(seconds.values()):.1f} s ({stages}; compress "
           f"{1e6 * seconds['compress'] / texels:.0f} us/texel)")
     for name, err in mset.info.get("errors", {}).items():
-        for where in ("measured", "heldout"):
+        for where in ("measured", "unseen" if "unseen" in err else "heldout"):
             e = err[where]
             print(f"  {name} at {e['what']}: PSNR {e['psnr_db']:.2f} dB, RMSE {e['rmse']:.4g}, "
                   f"Delta E 2000 mean {e['delta_e2000_mean']:.2f}")

@@ -1,6 +1,11 @@
 """Error of a compressed material against its source: RMSE, PSNR and CIE Delta E 2000 (on
 sRGB-encoded values, so on what a display shows), at the measured directions and at directions
-the encoder never saw (`heldout_errors`)."""
+the encoder never saw (`generalisation`), by one of two methods with two names:
+
+- **unseen pairs** (a synthetic source): the material shaded afresh at random (light, view)
+  pairs, which no file's directions include (`unseen_pair_errors`);
+- **held-out directions** (measured data): a seeded 10% of the directions left out of a second
+  compress, and measured there."""
 
 from __future__ import annotations
 
@@ -98,8 +103,8 @@ def material_errors(mset: MaterialSet, material: str, btf: BTF,
     return out
 
 
-HELDOUT_PAIRS = 2000        # random direction pairs a synthetic source is shaded at
-HELDOUT_ROWS = 400_000      # texel x pair rows decoded at most
+UNSEEN_PAIRS = 2000        # random direction pairs a synthetic source is shaded at
+UNSEEN_ROWS = 400_000      # texel x pair rows decoded at most
 
 
 def random_pairs(n: int, max_theta: float, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
@@ -118,30 +123,30 @@ def is_synthetic(btf: BTF) -> bool:
     return btf.info.get("source") == "mlvq synth"
 
 
-def heldout_set(btf: BTF, pairs: int = HELDOUT_PAIRS,
+def unseen_set(btf: BTF, pairs: int = UNSEEN_PAIRS,
                 seed: int = 1) -> tuple[BTF, np.ndarray, np.ndarray]:
     """The synthetic source shaded afresh at random direction pairs within its measured cap
     (quantized like the source), and the (pair, texel) rows to compare at: at most
-    HELDOUT_ROWS, so fewer pairs for big textures."""
+    UNSEEN_ROWS, so fewer pairs for big textures."""
     from mlvq.encoder.synth import shade
 
     texels = btf.height * btf.width
-    pairs = max(1, min(pairs, HELDOUT_ROWS // texels or 1))
+    pairs = max(1, min(pairs, UNSEEN_ROWS // texels or 1))
     light, view = random_pairs(pairs, float(max(btf.light[:, 0].max(), btf.view[:, 0].max())),
                                seed)
     fresh = shade(btf, light, view)                     # the same material at new directions
     d, t = np.divmod(np.arange(pairs * texels), texels)
-    rows = np.random.default_rng(seed).choice(len(d), min(len(d), HELDOUT_ROWS), replace=False)
+    rows = np.random.default_rng(seed).choice(len(d), min(len(d), UNSEEN_ROWS), replace=False)
     return fresh, d[rows], t[rows]
 
 
-def synthetic_heldout_errors(mset: MaterialSet, material: str, btf: BTF,
-                             pairs: int = HELDOUT_PAIRS, seed: int = 1,
+def unseen_pair_errors(mset: MaterialSet, material: str, btf: BTF,
+                             pairs: int = UNSEEN_PAIRS, seed: int = 1,
                              held: tuple[BTF, np.ndarray, np.ndarray] | None = None
                              ) -> dict[str, float]:
-    """Compare the decode with `heldout_set` (made here unless given, so that several files of
+    """Compare the decode with `unseen_set` (made here unless given, so that several files of
     one source share it): how the fit generalises."""
-    fresh, d, t = held if held is not None else heldout_set(btf, pairs, seed)
+    fresh, d, t = held if held is not None else unseen_set(btf, pairs, seed)
     decoded = ReferenceEvaluator(mset, np.float32).evaluate(material, coords_for(fresh, d, t))
     out = errors(fresh.samples(d, t), decoded, btf.hdr)
     out.update(samples=int(len(d)), pairs=int(fresh.n_directions))
@@ -149,9 +154,10 @@ def synthetic_heldout_errors(mset: MaterialSet, material: str, btf: BTF,
 
 
 def generalisation(mset: MaterialSet, material: str, btf: BTF, settings) -> dict[str, dict]:
-    """Errors at the measured directions and at directions the fit did not see: for a synthetic
-    source, fresh shading at random pairs; for measured data, a compress (same settings) of all
-    but a seeded 10% of the directions, measured at those. `mset` itself is left as it is."""
+    """Errors at the measured directions ("measured") and at directions the fit did not see: for
+    a synthetic source at unseen pairs ("unseen"), for measured data at held-out directions
+    ("heldout": a compress, same settings, of all but a seeded 10% of the directions, measured
+    at those). `mset` itself is left as it is."""
     from dataclasses import replace
 
     from mlvq.encoder.compress import compress_btfs
@@ -160,11 +166,13 @@ def generalisation(mset: MaterialSet, material: str, btf: BTF, settings) -> dict
     measured = material_errors(mset, material, btf)
     measured["what"] = "the measured directions"
     if is_synthetic(btf):
-        heldout = synthetic_heldout_errors(mset, material, btf)
-        heldout["what"] = f"{heldout['pairs']} random direction pairs"
-    else:
-        held = holdout_mask(btf.n_directions, seed=1)
-        part = compress_btfs({material: btf.subset(~held)}, replace(settings, max_bytes=None))
-        heldout = material_errors(part, material, btf.subset(held))
-        heldout["what"] = f"{int(held.sum())} held-out directions"
+        unseen = unseen_pair_errors(mset, material, btf)
+        unseen["what"] = f"{unseen['pairs']} unseen direction pairs"
+        # "heldout": this method's name before it was told apart from the one below
+        # (deprecated; readers of older headers look there)
+        return {"measured": measured, "unseen": unseen, "heldout": unseen}
+    held = holdout_mask(btf.n_directions, seed=1)
+    part = compress_btfs({material: btf.subset(~held)}, replace(settings, max_bytes=None))
+    heldout = material_errors(part, material, btf.subset(held))
+    heldout["what"] = f"{int(held.sum())} held-out directions"
     return {"measured": measured, "heldout": heldout}

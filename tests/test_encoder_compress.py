@@ -209,8 +209,12 @@ def test_cli_synth_then_compress(tmp_path):
     for stored in (mset.p1, mset.p2_scale, mset.p3_scale, mset.p4_scale, mset.materials["w"].p6_scale):
         assert not np.any(stored.view(np.uint32) & np.uint32((1 << 11) - 1))   # 23 - 12 bits zero
     assert mset.info["errors"]["w"]["measured"]["psnr_db"] > 15
-    assert mset.info["errors"]["w"]["heldout"]["psnr_db"] > 15   # fresh shading, 2000 pairs
-    assert mset.info["errors"]["f"]["heldout"]["what"] == "656 held-out directions"
+    # two methods, two names: a synthetic source (the .npz) at unseen pairs (shaded afresh),
+    # the folder (read as measured data) at held-out directions; the old key stays an alias
+    w, f = mset.info["errors"]["w"], mset.info["errors"]["f"]
+    assert w["unseen"]["psnr_db"] > 15 and w["unseen"]["what"] == "2000 unseen direction pairs"
+    assert w["heldout"] == w["unseen"]   # deprecated name of the same figures
+    assert set(f) == {"measured", "heldout"} and f["heldout"]["what"] == "656 held-out directions"
     args = parser.parse_args(["metrics", str(out), "-m", f"w={src}", "--samples", "1000"])
     assert args.func(args) == 0
 

@@ -114,7 +114,7 @@ def test_rd_bench_judges_the_default_quality_against_its_target():
 
     def row(setting, db, held, ratio=None):
         return {"resample": "fit", "setting": setting, "ratio": ratio,
-                "mlvq": {"psnr_db": db}, "heldout": {"psnr_db": held}}
+                "mlvq": {"psnr_db": db}, "unseen": {"psnr_db": held}}
 
     floor = row("floor", 39.6, 39.3)
     db, held, ratio = TARGET
