@@ -5,13 +5,14 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from pathlib import Path
 
 import numpy as np
 
 from mlvq.kernels import BACKENDS, PRESETS, make_evaluator
 from mlvq.kernels import parametrization as pm
 from mlvq.kernels.calibration import AUTO, QUALITIES, calibration, choose_quality
-from mlvq.materialset import ROW_MEMBERS, MaterialSet
+from mlvq.materialset import ROW_MEMBERS, MaterialSet, default_material_path
 from mlvq.ratio import compression_ratio, file_bytes, format_ratio, header_source_bytes
 
 
@@ -37,7 +38,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=cmd_eval)
 
     p = sub.add_parser("info", help="header, sizes and compression figures of a .mlvq file")
-    p.add_argument("file", metavar="FILE.mlvq", help="the material set")
+    p.add_argument("file", metavar="FILE.mlvq", nargs="?", type=Path,
+                   help="the material set (default: the embedded default material, what "
+                   "`mlvq serve` serves without --material)")
     p.add_argument("--json", action="store_true", help="print JSON instead of text")
     p.add_argument("--calibrate", action="store_true",
                    help="also measure each preset's error against full and its rate (what "
@@ -111,7 +114,8 @@ def info(mset: MaterialSet) -> dict:
 
 
 def cmd_info(args: argparse.Namespace) -> int:
-    mset = MaterialSet.read(args.file)
+    path = args.file if args.file is not None else default_material_path()
+    mset = MaterialSet.read(path)
     data = info(mset)
     if args.calibrate:
         options = {"device": args.device} if args.backend == "opencl" else {}
@@ -120,7 +124,8 @@ def cmd_info(args: argparse.Namespace) -> int:
         print(json.dumps(data, indent=1))
         return 0
     g = data["grid"]
-    print(f"{args.file}: colour model {data['color_model']}, grid phi_v {g['n_phi']} x theta_v "
+    print(f"{path if args.file is not None else f'the embedded default material ({path})'}: "
+          f"colour model {data['color_model']}, grid phi_v {g['n_phi']} x theta_v "
           f"{g['n_theta']} x alpha {g['n_alpha']} x beta {g['n_beta']} ({g['beta_spacing']} spacing)")
     for m in data["materials"]:
         print(f"  material {m['name']}: {m['width']} x {m['height']} texels, rgb_scale {m['rgb_scale']:g}")

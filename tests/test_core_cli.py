@@ -141,6 +141,18 @@ def test_info_text_and_json(material_file, capsys):
     assert data["rows"]["p4_index"] == 20
 
 
+def test_info_without_a_file_describes_the_embedded_default(capsys):
+    """What `mlvq serve` serves with no --material, described without finding its path."""
+    from mlvq.materialset import default_material_path
+
+    path = default_material_path()
+    assert main(["info"]) == 0
+    text = capsys.readouterr().out
+    assert text.startswith(f"the embedded default material ({path}): colour model ")
+    assert main(["info", "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["materials"][0]["name"] == "default"
+
+
 def test_console_script_lists_subcommands():
     out = subprocess.run([sys.executable, "-m", "mlvq", "--help"], capture_output=True, text=True,
                          check=True).stdout
