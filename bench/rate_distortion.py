@@ -41,12 +41,12 @@ from mlvq.encoder.fit import decode_weights
 from mlvq.encoder.metrics import errors, unseen_set, material_errors, sample_pairs, \
     unseen_pair_errors
 from mlvq.encoder.resample import Resampler
-from mlvq.encoder.synth import KINDS, synthesize
+from mlvq.encoder.synth import DEFAULT_SEED, KINDS, synthesize
 from mlvq.ratio import compression_ratio, file_bytes
 
 log = logging.getLogger(__name__)
 
-KIND, SIZE, SEED = "weave", 32, 0   # a height field with parallax, masking and cast shadows
+KIND, SIZE, SEED = "weave", 32, DEFAULT_SEED   # a height field with parallax, masking, shadows
 QUALITIES = (0.25, 0.5, 0.75)   # --quality 1 adds the near-lossless point (2 min more)
 # the default quality's target on KIND at SIZE: (measured dB, unseen-pair dB, ratio)
 TARGET = (34.0, 31.0, 40.0)

@@ -28,10 +28,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                               "folder (tlXXX_plXXX_tvXXX_pvXXX.png/.exr), an .npz array file "
                               "or a UBO2014 BDIF .btf file, chosen by its suffix.")
     p.add_argument("out", type=Path, help="output folder, or FILE.npz, or FILE.btf")
-    from mlvq.encoder.synth import KINDS
+    from mlvq.encoder.synth import DEFAULT_SEED, KINDS
     p.add_argument("--kind", choices=KINDS, default="bumps", help="height-field surface to synthesize")
     p.add_argument("--size", type=int, default=32, help="texels per side (default 32)")
-    p.add_argument("--seed", type=int, default=0, help="random seed (the same seed, the same BTF)")
+    p.add_argument("--seed", type=int, default=DEFAULT_SEED,
+                   help=f"random seed (the same seed, the same BTF; default {DEFAULT_SEED}, the "
+                   "seed of mlvq bench rd and the README's figures)")
     p.add_argument("--hdr", action="store_true", help="linear half floats (EXR) instead of 8-bit sRGB")
     p.add_argument("--directions", type=Path,
                    help="text or .npy file of directions in degrees: rows (theta, phi) used for "

@@ -20,6 +20,7 @@ from mlvq.errors import InvalidInput
 log = logging.getLogger(__name__)
 
 KINDS = ("bumps", "noise", "weave", "tiles")
+DEFAULT_SEED = 0  # `mlvq synth`'s and `mlvq bench rd`'s: the README's figures are for this seed
 AMBIENT = 0.04      # light-independent fill (stands in for interreflection), times albedo
 MIN_COS = 0.02      # directions lower than this above the horizon march as if at this height
 
@@ -246,7 +247,7 @@ def render(surf: Surface, depth: float, light: np.ndarray, view: np.ndarray,
     return out
 
 
-def synthesize(kind: str = "bumps", size: int = 32, seed: int = 0, *, hdr: bool = False,
+def synthesize(kind: str = "bumps", size: int = 32, seed: int = DEFAULT_SEED, *, hdr: bool = False,
                light: np.ndarray | None = None, view: np.ndarray | None = None,
                depth: float = 0.04, exposure: float = 1.0, name: str | None = None) -> BTF:
     """A synthetic BTF on `size` x `size` texels; directions default to the Bonn 81 x 81 set.
