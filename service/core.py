@@ -97,8 +97,8 @@ class Core:
         return self.worker.alive
 
     def _added(self, lset: LoadedSet) -> None:
-        """A set loaded through the repository: warmed up on its first request (before: at
-        start-up, by `start`), or now with --preload."""
+        """A set loaded through the repository (`start` warms up the configured ones): warmed
+        up by its first request, or here with --preload."""
         if self.ready and self.config.preload:
             self.worker.warm_up(lset, keep=True)
 
