@@ -1,11 +1,11 @@
 """Running the app: `serve` (blocking, what `mlvq serve` calls) and `ServerThread` (uvicorn on
 a background thread of this process, for tests and benchmarks).
 
-Both bind the HTTP socket first, so a port in use is one clear error before anything loads and
-"listening on" is only logged once the socket is bound, and both run uvicorn with the protocol
-class of http_limits.py (request-head deadline, body pauses, connection cap). `serve` loads the
-materials before uvicorn starts, so a file that cannot be served is one log line, and nothing
-left to serve one error line."""
+Both bind the HTTP socket first (and `serve` tries the gRPC port), so a port in use is one
+clear error before anything loads and "listening on" is only logged once the socket is bound,
+and both run uvicorn with the protocol class of http_limits.py (request-head deadline, body
+pauses, connection cap). `serve` loads the materials before uvicorn starts, so a file that
+cannot be served is one log line, and nothing left to serve one error line."""
 
 from __future__ import annotations
 
@@ -15,6 +15,7 @@ import json
 import logging
 import os
 import queue
+import signal
 import socket
 import threading
 import time
@@ -98,8 +99,9 @@ def connection_limits(config: ServiceConfig) -> tuple[ServiceConfig, HttpLimits]
     return dataclasses.replace(config, max_connections=limits.max_connections), limits
 
 
-def listen(host: str, port: int, backlog: int) -> socket.socket:
-    """The bound, listening HTTP socket; MLVQError with one line when it cannot be had."""
+def listen(host: str, port: int, backlog: int, flag: str = "") -> socket.socket:
+    """The bound, listening HTTP socket; MLVQError with one line (naming `flag`, the option
+    that gave the port, if given) when it cannot be had."""
     try:
         family, kind, proto, _, address = socket.getaddrinfo(
             host, port, type=socket.SOCK_STREAM, proto=socket.IPPROTO_TCP,
@@ -118,7 +120,16 @@ def listen(host: str, port: int, backlog: int) -> socket.socket:
     except OSError as exc:  # gaierror included; create_server adds the address to strerror
         reason = os.strerror(exc.errno) if isinstance(exc.errno, int) and exc.errno > 0 \
             and not isinstance(exc, socket.gaierror) else (exc.strerror or str(exc))
-        raise MLVQError(f"cannot listen on {host}:{port}: {reason}") from None
+        raise MLVQError(f"cannot listen on {host}:{port}{f' ({flag})' if flag else ''}: "
+                        f"{reason}") from None
+
+
+def check_grpc_port(config: ServiceConfig) -> None:
+    """A taken gRPC port is one line before anything loads, as the HTTP port is. gRPC's own
+    bind (without SO_REUSEPORT) refuses it too, but only once uvicorn starts, after the
+    materials have loaded, and with a traceback."""
+    if config.grpc_enabled and config.grpc_port:
+        listen(config.host, config.grpc_port, 1, "--grpc-port").close()
 
 
 def _uvicorn_config(app: Any, limits: HttpLimits) -> uvicorn.Config:
@@ -138,7 +149,9 @@ def serve(config: ServiceConfig) -> None:
     sock = listen(config.host, config.port, limits.backlog)
     config = dataclasses.replace(config, port=sock.getsockname()[1])
     app = create_app(config)
+    signal.signal(signal.SIGTERM, _exit_on_sigterm)
     try:
+        check_grpc_port(config)
         app.state.core.load_materials()  # before uvicorn: a StartupError is one line, no traceback
     except BaseException:
         sock.close()
@@ -159,6 +172,14 @@ def serve(config: ServiceConfig) -> None:
                            _DroppingQueueHandler.dropped)
     if not server.started:
         raise SystemExit(1)  # start-up failed; uvicorn has logged why
+
+
+def _exit_on_sigterm(signum: int, frame: Any) -> None:
+    """uvicorn shuts down gracefully on SIGTERM, then raises it again once its own handler is
+    gone: exit then as after Ctrl-C (status 0, after `serve`'s clean-up). Killed by it, the
+    process skipped the JSON process's clean-up, and the resource tracker warned of leaked
+    semaphores."""
+    raise SystemExit(0)
 
 
 class ServerThread:

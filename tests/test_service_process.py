@@ -3,6 +3,7 @@ the packaged default material when no --material is given."""
 
 from __future__ import annotations
 
+import asyncio
 import os
 import signal
 import subprocess
@@ -28,7 +29,8 @@ def start(args: list[str], env: dict[str, str] | None = None) -> tuple[subproces
         proc = subprocess.Popen([sys.executable, "-m", "mlvq", "serve", *args, "--port", str(port),
                                  "--grpc-port", str(grpc_port)],
                                 env={**os.environ, **(env or {})}, stdout=subprocess.PIPE,
-                                stderr=subprocess.STDOUT, text=True)
+                                stderr=subprocess.STDOUT, text=True,
+                                start_new_session=True)  # its own group, as a terminal's job
         deadline = time.monotonic() + 60
         while time.monotonic() < deadline and proc.poll() is None:
             try:
@@ -106,3 +108,67 @@ def test_serve_rejects_a_broken_material_file(tmp_path):
                           capture_output=True, text=True, timeout=60)
     assert proc.returncode != 0
     assert "broken.mlvq" in proc.stdout + proc.stderr and "ZIP" in proc.stdout + proc.stderr
+
+
+def test_a_taken_grpc_port_is_refused_in_one_line(tmp_path):
+    """A second server on a gRPC port in use exits with one line, as for the HTTP port; it
+    used to listen beside the first (SO_REUSEPORT), which then got a share of the calls."""
+    path, _ = write_material_set(tmp_path)
+    first, _, grpc_port = start(["--material", str(path), "--backend", "numpy"])
+    try:
+        second = subprocess.run([sys.executable, "-m", "mlvq", "serve", "--backend", "numpy",
+                                 "--material", str(path), "--port", str(free_port()),
+                                 "--grpc-port", str(grpc_port)],
+                                capture_output=True, text=True, timeout=60)
+    finally:
+        stop(first)
+    assert second.returncode == 1
+    assert (second.stdout + second.stderr).strip() == \
+        f"mlvq serve: error: cannot listen on 127.0.0.1:{grpc_port} (--grpc-port): " \
+        "Address already in use"
+
+
+def test_grpc_does_not_share_a_port_with_another_grpc_server():
+    """gRPC's own bind refuses a port that another gRPC server holds with SO_REUSEPORT (the
+    case the check before start-up can miss: a port taken while the materials load)."""
+    import grpc
+
+    from mlvq.errors import MLVQError
+    from mlvq.service.config import ServiceConfig
+    from mlvq.service.core import Core
+    from mlvq.service.dataplane import DataPlane
+    from mlvq.service.grpc_server import start_grpc
+
+    async def run() -> None:
+        other = grpc.aio.server()  # gRPC's defaults: SO_REUSEPORT set
+        port = other.add_insecure_port("127.0.0.1:0")
+        await other.start()
+        try:
+            config = ServiceConfig(backend="numpy", grpc_port=port)
+            with pytest.raises(MLVQError, match=f"cannot listen on 127.0.0.1:{port} "
+                                                r"\(--grpc-port\)"):
+                await start_grpc(DataPlane(Core(config)))
+        finally:
+            await other.stop(None)
+    asyncio.run(run())
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["ctrl-c", "sigterm"])
+@pytest.mark.parametrize("to", ["group", "server"])
+def test_a_signal_stops_the_server_quietly(tmp_path, sig, to):
+    """Ctrl-C (SIGINT to the whole process group, as a terminal sends it) or SIGTERM (to the
+    group, as systemd, or to the server alone, as `docker stop`): a graceful stop with status 0,
+    no traceback from the spawned JSON process, no leaked-semaphore warning."""
+    path, _ = write_material_set(tmp_path)
+    proc, port, _ = start(["--material", str(path), "--backend", "numpy"])
+    big = {"material": "first", "coords": random_coords(30_000).tolist()}  # the JSON process
+    assert httpx.post(f"http://127.0.0.1:{port}/evaluate", json=big, timeout=60).status_code == 200
+    (os.killpg if to == "group" else os.kill)(proc.pid, sig)
+    try:
+        output = proc.communicate(timeout=30)[0]
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        raise AssertionError(f"not stopped within 30 s:\n{proc.communicate()[0]}") from None
+    assert proc.returncode == 0, output
+    assert "Traceback" not in output and "leaked semaphore" not in output, output
+    assert "device worker stopped" in output
