@@ -35,7 +35,7 @@ from mlvq.materialset import ArchiveLimits, MaterialSet, read_npy_header
 from mlvq.service import open_inference_pb2 as pb
 from mlvq.service import wire
 from mlvq.service.errors import ServiceError
-from mlvq.service.shared_memory import SharedMemoryRegistry
+from mlvq.service.shared_memory import RequestRegions, SharedMemoryRegistry
 from mlvq.testing import random_coords, random_material_set
 
 # what each parser may raise for input it refuses
@@ -101,7 +101,7 @@ def _evaluate(media: str) -> Callable[..., Any]:
 
 def _grpc(data: bytes) -> Any:
     return wire.query_from_grpc("first", pb.ModelInferRequest.FromString(data),
-                                SharedMemoryRegistry())
+                                RequestRegions(SharedMemoryRegistry()))
 
 
 # name -> (strategies of the arguments, the parser)
@@ -112,7 +112,7 @@ PARSERS: dict[str, tuple[tuple[st.SearchStrategy, ...], Callable[..., Any]]] = {
     "REST JSON body": ((_json_body(VALID["json"]), PARAMS, st.none()), _evaluate(wire.JSON)),
     "v2 JSON and binary body": (
         (_json_body(VALID["v2"]), HEADER_LENGTHS),
-        lambda body, hl: wire.query_from_v2_rest("first", body, hl, SharedMemoryRegistry())),
+        lambda body, hl: wire.query_from_v2_rest("first", body, hl, RequestRegions(SharedMemoryRegistry()))),
     "gRPC ModelInferRequest": ((inputs(VALID["grpc"]),), _grpc),
     "repository load parameters": ((JSON_VALUES,), wire.load_params_from_json),
     ".mlvq archive": ((inputs(VALID["archive"]),),

@@ -54,8 +54,9 @@ class ServiceConfig:
 
     @property
     def inflight_budget(self) -> int:
-        """Bytes of HTTP request bodies held at once: the flag, or a quarter of this machine's
-        (or its container's) memory; never below one body of --max-body-bytes."""
+        """Bytes of request data held at once (http_limits.BodyBudget): the flag, or a quarter
+        of this machine's (or its container's) memory; never below one body of
+        --max-body-bytes."""
         return max(self.max_inflight_bytes or available_memory() // 4, self.max_body_bytes)
 
     @property
@@ -80,10 +81,10 @@ HELP: dict[str, str] = {
                "auto (the most accurate within 1.5x the fastest's cost, on each set's "
                "calibration)",
     "max_body_bytes": "largest request body (HTTP) or message (gRPC); larger ones get 413",
-    "max_inflight_bytes": "bytes of HTTP request bodies held at once, all connections together "
-                          "(at least --max-body-bytes); a body that would pass it gets 503 with "
-                          "Retry-After before it is read; 0: a quarter of this machine's or "
-                          "container's memory",
+    "max_inflight_bytes": "bytes of request data held at once, every way in together (HTTP "
+                          "bodies and gRPC messages as they arrive, inputs copied from shared "
+                          "memory; at least --max-body-bytes); past it 503 / UNAVAILABLE with "
+                          "Retry-After; 0: a quarter of this machine's or container's memory",
     "max_queue": "requests waiting for the device; beyond it 503 with Retry-After",
     "batch_rows": "coordinate budget of one merged kernel dispatch",
     "batch_wait_ms": "how long the device worker waits for more requests to merge",

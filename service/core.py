@@ -113,22 +113,20 @@ class Core:
         _, lset = self.registry.lookup(material)
         return lset.calibration.to_json() if lset.calibration is not None else None
 
-    async def evaluate(self, query: wire.Query, out: np.ndarray | None = None) -> wire.Answer:
-        """Queue, await the device; float32 [N, 3] in request order (in `out`, float32 [N, 3],
-        when given) and the preset used (what "auto" chose). Rows the mask marks as having no
-        surface are (0, 0, 0) and never reached the device. A row the device answered with NaN
-        is looked up in the request: an invalid one fails the request with BadRequest naming
-        it (what the answer's rows already written to `out` hold is then unspecified)."""
+    async def evaluate(self, query: wire.Query) -> wire.Answer:
+        """Queue, await the device; float32 [N, 3] in request order and the preset used (what
+        "auto" chose). Rows the mask marks as having no surface are (0, 0, 0) and never reached
+        the device. A row the device answered with NaN is looked up in the request: an invalid
+        one fails the request with BadRequest naming it."""
         material, lset = self.registry.lookup(query.material)
         if not self.ready:
             raise Unavailable("the server is not ready", self.config.retry_after_s)
         quality = query.quality or self.config.quality
-        rgb, used, has_nan = await self._run(lset, material, quality, query, query.coords,
-                                             out if query.mask is None else None)
+        rgb, used, has_nan = await self._run(lset, material, quality, query, query.coords)
         if has_nan:
             await self._name_invalid_row(query)
         if query.mask is not None:
-            full = np.empty((query.rows, 3), np.float32) if out is None else out
+            full = np.empty((query.rows, 3), np.float32)
             full[~query.mask] = 0.0
             full[query.mask] = rgb
             rgb = full
@@ -143,12 +141,12 @@ class Core:
             None, wire.validate_coords, query.coords, query.layout, rows)
 
     async def _run(self, lset: LoadedSet, material: str, quality: str, query: wire.Query,
-                   coords: np.ndarray, out: np.ndarray | None) -> tuple[np.ndarray, str, bool]:
+                   coords: np.ndarray) -> tuple[np.ndarray, str, bool]:
         if coords.shape[0] == 0 and quality != AUTO:
             return np.zeros((0, 3), np.float32), quality, False
         loop = asyncio.get_running_loop()
         job = Job(lset, material, quality, query.layout, coords, loop, loop.create_future(),
-                  query.max_error, out)
+                  query.max_error)
         self.worker.submit(job)
         try:
             return await job.future

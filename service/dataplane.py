@@ -27,7 +27,7 @@ from mlvq.service.core import Core
 from mlvq.service.errors import BadRequest, Forbidden, NotFound, ServiceError, Unauthorized
 from mlvq.service.http_limits import BodyBudget
 from mlvq.service.metrics import Metrics
-from mlvq.service.shared_memory import SharedMemoryRegistry
+from mlvq.service.shared_memory import RequestRegions, SharedMemoryRegistry
 
 T = TypeVar("T")
 
@@ -135,6 +135,8 @@ class DataPlane:
             raise BadRequest("send one .mlvq file per load request")
         if files:
             self._check_writes("load an uploaded file")
+        elif self.core.registry.find(name) is not None:  # a reload stops what clients are served
+            self._check_writes("reload a served material set")
         repo, loop = self.core.repository, asyncio.get_running_loop()
         if files:
             await loop.run_in_executor(None, repo.load_bytes, name, files[0])
@@ -153,58 +155,68 @@ class DataPlane:
                             "--token (and send the token) or --allow-repository-writes")
 
     # -- system shared memory -----------------------------------------------------------------
-    def register_shared_memory(self, name: str, key: str, offset: Any, byte_size: Any,
+    # Only a client on this host (loopback) may use the extension: a remote one could
+    # otherwise read or overwrite any object this server can open, or see and drop the
+    # regions of local clients.
+    def register_shared_memory(self, name: str, key: Any, offset: Any, byte_size: Any,
                                local: bool) -> None:
-        """Map a client's shared-memory object; only a client on this host (loopback) may:
-        a remote one could otherwise read or overwrite any object this server can open."""
-        if not local:
-            raise Forbidden("system shared memory is for clients on the server's host; "
-                            "register regions over loopback")
+        """Open a client's shared-memory object under `name`."""
+        _check_local(local)
         self.shared_memory.register(name, key, offset, byte_size)
 
-    def unregister_shared_memory(self, name: str = "") -> None:
+    def unregister_shared_memory(self, local: bool, name: str = "") -> None:
+        _check_local(local)
         self.shared_memory.unregister(name)
 
-    def shared_memory_status(self, name: str = "") -> list[dict[str, Any]]:
+    def shared_memory_status(self, local: bool, name: str = "") -> list[dict[str, Any]]:
+        _check_local(local)
         return self.shared_memory.status(name)
 
-    def _output_array(self, query: wire.Query) -> np.ndarray | None:
-        """The request's output region as float32 [N, 3], for the device to decode into."""
+    def _write_output(self, query: wire.Query, answer: wire.Answer) -> None:
+        """The answer's rows into the request's output region (written, never mapped: see
+        shared_memory.py)."""
         region = query.output_region
-        if region is None:
-            return None
-        nbytes = query.rows * 3 * wire.F32.itemsize
-        view = self.shared_memory.view(region.region, region.offset, nbytes,
-                                       f"output {wire.OUTPUT}")
-        return np.frombuffer(view, wire.F32, query.rows * 3).reshape(query.rows, 3)
+        rgb = np.ascontiguousarray(answer.rgb, wire.F32)
+        self.shared_memory.write(region.region, region.offset, memoryview(rgb).cast("B"),
+                                 f"output {wire.OUTPUT}")
 
     # -- inference ----------------------------------------------------------------------------
-    async def infer(self, protocol: str, decode: Callable[[], wire.Query], size: int,
+    async def infer(self, protocol: str, decode: Callable[[wire.Regions], wire.Query], size: int,
                     encode: Callable[[wire.Query, wire.Answer], T],
                     started: float | None = None,
                     guard: Callable[[Awaitable[Any]], Awaitable[Any]] | None = None) -> T:
         """Decode (off the event loop above OFFLOAD_BYTES), evaluate, encode, observe.
-        `started` is when the transport began receiving the request; `guard` wraps the wait
-        for the device (REST cancels it when the client goes away)."""
+        `decode` reads shared-memory inputs through the regions it is given, which account
+        them in the in-flight budget until the answer is encoded. `started` is when the
+        transport began receiving the request; `guard` wraps the wait for the device (REST
+        cancels it when the client goes away)."""
         t0 = time.perf_counter() if started is None else started
         model = ""
+        loop = asyncio.get_running_loop()
         try:
-            # `size` cannot count tensors that a request takes from shared memory
-            if size > OFFLOAD_BYTES or self.shared_memory.active:
-                query = await asyncio.get_running_loop().run_in_executor(None, decode)
-            else:
-                query = decode()
-            model = query.material or ""
-            t1 = time.perf_counter()
-            work = self.core.evaluate(query, self._output_array(query))
-            answer = await (guard(work) if guard else work)
-            model = answer.material
-            t2 = time.perf_counter()
-            if answer.rgb.nbytes > json_process.ARRAY_THRESHOLD:  # a JSON answer holds the GIL
-                encoded = await asyncio.get_running_loop().run_in_executor(
-                    None, encode, query, answer)
-            else:
-                encoded = encode(query, answer)
+            with self.bodies.account() as take:
+                regions = RequestRegions(self.shared_memory, take)
+                # `size` cannot count tensors that a request takes from shared memory
+                if size > OFFLOAD_BYTES or self.shared_memory.active:
+                    query = await loop.run_in_executor(None, decode, regions)
+                else:
+                    query = decode(regions)
+                model = query.material or ""
+                t1 = time.perf_counter()
+                work = self.core.evaluate(query)
+                answer = await (guard(work) if guard else work)
+                model = answer.material
+                t2 = time.perf_counter()
+                big = answer.rgb.nbytes > json_process.ARRAY_THRESHOLD
+                if query.output_region is not None:
+                    if big:
+                        await loop.run_in_executor(None, self._write_output, query, answer)
+                    else:
+                        self._write_output(query, answer)
+                if big:  # a JSON answer holds the GIL
+                    encoded = await loop.run_in_executor(None, encode, query, answer)
+                else:
+                    encoded = encode(query, answer)
             t3 = time.perf_counter()
         except BaseException:
             label = self._label(model)
@@ -223,3 +235,9 @@ class DataPlane:
         m.transfer_seconds.labels("out", model, "1").observe(t3 - t2)
         m.request_seconds.labels(protocol, model, "1").observe(t3 - t0)
         self.core.stats(model).finished(True, t3 - t0, t1 - t0, t3 - t2)
+
+
+def _check_local(local: bool) -> None:
+    if not local:
+        raise Forbidden("system shared memory is for clients on the server's host; use it "
+                        "over loopback")

@@ -14,12 +14,14 @@ import grpc
 from mlvq.service import open_inference_pb2 as pb
 from mlvq.service import wire
 from mlvq.service.dataplane import DataPlane
-from mlvq.service.errors import BadRequest, ServiceError
+from mlvq.service.errors import BadRequest, ServiceError, Unavailable
+from mlvq.service.http_limits import BodyBudget
 
 logger = logging.getLogger(__name__)
 
 SERVICE = "inference.GRPCInferenceService"
 PROBE_METHODS = {"ServerLive": "live", "ServerReady": "ready"}  # dataplane operations
+IDENTITY_ONLY = 1 << grpc.Compression.NoCompression.value  # the enabled-algorithms bitset
 
 
 class Servicer:
@@ -49,10 +51,9 @@ class Servicer:
 
     async def ModelInfer(self, request: Any, context: Any) -> Any:
         model = self.dataplane.model(request.model_name, request.model_version)
-        regions = self.dataplane.shared_memory
         return await self.dataplane.infer(
-            "grpc", lambda: wire.query_from_grpc(model, request, regions), request.ByteSize(),
-            wire.grpc_answer)
+            "grpc", lambda regions: wire.query_from_grpc(model, request, regions),
+            request.ByteSize(), wire.grpc_answer)
 
     async def ModelStatistics(self, request: Any, context: Any) -> Any:
         stats = []
@@ -81,7 +82,8 @@ class Servicer:
     async def SystemSharedMemoryStatus(self, request: Any, context: Any) -> Any:
         status = pb.SystemSharedMemoryStatusResponse.RegionStatus
         return pb.SystemSharedMemoryStatusResponse(regions={
-            r["name"]: status(**r) for r in self.dataplane.shared_memory_status(request.name)})
+            r["name"]: status(**r)
+            for r in self.dataplane.shared_memory_status(_loopback(context.peer()), request.name)})
 
     async def SystemSharedMemoryRegister(self, request: Any, context: Any) -> Any:
         self.dataplane.register_shared_memory(request.name, request.key, request.offset,
@@ -89,7 +91,7 @@ class Servicer:
         return pb.SystemSharedMemoryRegisterResponse()
 
     async def SystemSharedMemoryUnregister(self, request: Any, context: Any) -> Any:
-        self.dataplane.unregister_shared_memory(request.name)
+        self.dataplane.unregister_shared_memory(_loopback(context.peer()), request.name)
         return pb.SystemSharedMemoryUnregisterResponse()
 
 
@@ -133,8 +135,15 @@ class Undecodable:
         self.message_type, self.error = message_type, error
 
 
-def _parser(message: Any) -> Callable[[bytes], Any]:
+class OverBudget:
+    """What the deserializer gives for a message that the in-flight budget cannot hold now:
+    refused (UNAVAILABLE) before it is parsed into a second copy."""
+
+
+def _parser(message: Any, budget: BodyBudget) -> Callable[[bytes], Any]:
     def parse(data: bytes) -> Any:
+        if not budget.fits(len(data)):
+            return OverBudget()
         try:
             return message.FromString(data)
         except Exception as exc:  # DecodeError, or a nesting limit
@@ -144,7 +153,7 @@ def _parser(message: Any) -> Callable[[bytes], Any]:
 
 def _model_of(request: Any) -> str:
     """The model a request message names, for the failure metric."""
-    if isinstance(request, Undecodable):
+    if isinstance(request, (Undecodable, OverBudget)):
         return ""
     for field in ("model_name", "name"):
         if field in request.DESCRIPTOR.fields_by_name:
@@ -163,13 +172,20 @@ def _wrap(servicer: Servicer, name: str) -> Callable[[Any, Any], Awaitable[Any]]
         try:
             dataplane.authorize(operation,
                                 dict(context.invocation_metadata()).get("authorization"))
+            if isinstance(request, OverBudget):
+                raise dataplane.bodies.refusal()
             if isinstance(request, Undecodable):
                 raise BadRequest(f"the {name} request is not a valid {request.message_type} "
                                  f"protobuf message: {request.error}")
-            return await method(request, context)
+            with dataplane.bodies.account() as take:  # the message's bytes, as inflated
+                take(request.ByteSize())
+                return await method(request, context)
         except ServiceError as exc:
             dataplane.failed("grpc", exc, _model_of(request))
-            await context.abort(exc.grpc_code, exc.message)
+            # gRPC's own retry rule reads the pause from this trailer
+            pushback = (("grpc-retry-pushback-ms", str(round(exc.retry_after * 1000))),) \
+                if isinstance(exc, Unavailable) else ()
+            await context.abort(exc.grpc_code, exc.message, pushback)
         except (asyncio.CancelledError, grpc.aio.AbortError):
             raise
         except Exception as exc:
@@ -185,13 +201,16 @@ async def start_grpc(dataplane: DataPlane) -> tuple[grpc.aio.Server, int]:
     limit = config.max_body_bytes
     # the HTTP port's limits, for gRPC's own connections: a connection that has not finished
     # its HTTP/2 handshake in header_timeout_s is closed, and at most max_connections are open
+    # Compressed messages are refused (UNIMPLEMENTED) before they are inflated: 0.5 MB of
+    # gzip inflates to 480 MB, several times over in grpc's buffers and Python's copies.
     server = grpc.aio.server(options=[
         ("grpc.max_receive_message_length", limit), ("grpc.max_send_message_length", limit),
         ("grpc.server_handshake_timeout_ms", int(config.header_timeout_s * 1000)),
-        ("grpc.max_allowed_incoming_connections", config.max_connections)])
+        ("grpc.max_allowed_incoming_connections", config.max_connections),
+        ("grpc.compression_enabled_algorithms_bitset", IDENTITY_ONLY)])
     servicer = Servicer(dataplane)
     handlers = {name: grpc.unary_unary_rpc_method_handler(
-        _wrap(servicer, name), request_deserializer=_parser(req),
+        _wrap(servicer, name), request_deserializer=_parser(req, dataplane.bodies),
         response_serializer=resp.SerializeToString) for name, (req, resp) in _METHODS.items()}
     server.add_generic_rpc_handlers((grpc.method_handlers_generic_handler(SERVICE, handlers),))
     port = server.add_insecure_port(f"{config.host}:{config.grpc_port}")

@@ -10,6 +10,8 @@ Here:
 - a connection waiting for a request head (new, or idle between requests) gets
   `header_timeout_s` to complete it, however slowly the bytes trickle in; then it is answered
   408 (if it sent anything) and closed;
+- a request head may take `max_head_bytes`: past it, 431 and closed (httptools keeps every
+  header line it is sent, with no limit of its own);
 - while a body arrives, a pause longer than `body_timeout_s` closes the connection (time spent
   with reading paused because the application has not consumed the body does not count);
 - at most `max_connections` are open. A new connection beyond the cap closes the one that has
@@ -30,22 +32,29 @@ import collections
 import contextlib
 import logging
 import resource
+import threading
 import time
+import dataclasses
 from dataclasses import dataclass
 from typing import Any, Callable, Iterator
 
 from uvicorn.protocols.http.auto import AutoHTTPProtocol
 
 from mlvq.service.errors import Unavailable
+from mlvq.service.shared_memory import MAX_REGIONS
 
 logger = logging.getLogger(__name__)
 
 LOG_INTERVAL_S = 10.0
 _TIMEOUT_MESSAGE = b"the request head did not arrive in time"
-_TIMEOUT_408 = (b"HTTP/1.1 408 Request Timeout\r\ncontent-type: text/plain; charset=utf-8\r\n"
-                b"content-length: %d\r\nconnection: close\r\n\r\n%s"
-                % (len(_TIMEOUT_MESSAGE), _TIMEOUT_MESSAGE))
-_DESCRIPTOR_RESERVE = 128  # material files, gRPC, the device runtime, logs
+_HEAD_MESSAGE = b"the request head is over the limit of %d bytes"
+# material files, gRPC, the device runtime, logs; and one per shared-memory region
+_DESCRIPTOR_RESERVE = 64 + MAX_REGIONS
+
+
+def _closing_answer(status: bytes, message: bytes) -> bytes:
+    return (b"HTTP/1.1 %s\r\ncontent-type: text/plain; charset=utf-8\r\ncontent-length: %d\r\n"
+            b"connection: close\r\n\r\n%s" % (status, len(message), message))
 
 
 @dataclass(frozen=True)
@@ -54,6 +63,7 @@ class HttpLimits:
     body_timeout_s: float = 30.0
     max_connections: int = 4096
     backlog: int = 2048
+    max_head_bytes: int = 64 << 10
 
 
 def fit_to_descriptors(limits: HttpLimits, ports: int = 1) -> HttpLimits:
@@ -76,7 +86,7 @@ def fit_to_descriptors(limits: HttpLimits, ports: int = 1) -> HttpLimits:
     if cap < limits.max_connections:
         logger.warning("connection limit lowered from %d to %d to stay below the process's "
                        "descriptor limit of %d (ulimit -n)", limits.max_connections, cap, soft)
-    return HttpLimits(limits.header_timeout_s, limits.body_timeout_s, cap, backlog)
+    return dataclasses.replace(limits, max_connections=cap, backlog=backlog)
 
 
 class ThrottledLog:
@@ -110,32 +120,45 @@ class ThrottledLog:
 
 
 class BodyBudget:
-    """The bytes of HTTP request bodies held at once, all connections together: many big
-    bodies at the same time cannot take the server's memory, each one within --max-body-bytes
-    though it is. Used on the event loop only."""
+    """The bytes of request data held at once, every way in together: HTTP bodies, gRPC
+    messages (as inflated) and inputs copied out of shared memory. Many big requests at the
+    same time cannot take the server's memory, each one within --max-body-bytes though it is.
+    Bytes are taken as they arrive, never as announced: a client that announces a big body and
+    sends nothing holds nothing. Thread-safe (shared-memory inputs are read on worker
+    threads)."""
 
     def __init__(self, limit: int, retry_after_s: float):
         self.limit, self.retry_after_s = limit, retry_after_s
         self.held = 0
+        self._lock = threading.Lock()
+
+    def fits(self, n: int) -> bool:
+        """Whether `n` more bytes would fit now (a check before parsing; `take` is the rule)."""
+        return self.held + n <= self.limit
+
+    def refusal(self) -> Unavailable:
+        # no byte counts: they would tell a client exactly how much to send to fill the budget
+        return Unavailable("the server holds too much request data at once "
+                           "(--max-inflight-bytes); retry later", self.retry_after_s)
 
     @contextlib.contextmanager
     def account(self) -> Iterator[Callable[[int], None]]:
-        """`take(n)` for the bytes a body holds (announced, or as they arrive), given back when
-        the block ends; Unavailable (503, Retry-After) where they would pass the limit."""
+        """`take(n)` for bytes a request holds, given back when the block ends; Unavailable
+        (503, Retry-After) where they would pass the limit."""
         taken = 0
 
         def take(n: int) -> None:
             nonlocal taken
-            if self.held + n > self.limit:
-                raise Unavailable(f"the server holds {self.held} bytes of other request bodies, "
-                                  f"and {n} more would pass its limit of {self.limit} "
-                                  "(--max-inflight-bytes); retry later", self.retry_after_s)
-            self.held += n
+            with self._lock:
+                if self.held + n > self.limit:
+                    raise self.refusal()
+                self.held += n
             taken += n
         try:
             yield take
         finally:
-            self.held -= taken
+            with self._lock:
+                self.held -= taken
 
 
 class ConnectionGuard:
@@ -185,6 +208,7 @@ def protocol_class(limits: HttpLimits, base: type[asyncio.Protocol] = AutoHTTPPr
             self._timer: asyncio.TimerHandle | None = None
             self._head_since: float | None = None  # waiting for a request head since
             self._head_bytes = False               # ... and some of it has arrived
+            self._head_size = 0                    # ... how many bytes
             self._body_at = 0.0                    # when body bytes last arrived
             if not self.guard.admit(self):
                 transport.abort()
@@ -200,6 +224,16 @@ def protocol_class(limits: HttpLimits, base: type[asyncio.Protocol] = AutoHTTPPr
         def data_received(self, data: bytes) -> None:
             super().data_received(data)
             self._progress(True)
+            cycle = self.cycle
+            if self._head_since is not None and not self.transport.is_closing() and (
+                    cycle is None or not cycle.more_body):  # not the rest of an answered body
+                # bytes of a head not yet complete (the parser keeps every header line)
+                self._head_size += len(data)
+                if self._head_size > limits.max_head_bytes:
+                    self._disarm()
+                    self._answer_and_close(_closing_answer(
+                        b"431 Request Header Fields Too Large",
+                        _HEAD_MESSAGE % limits.max_head_bytes), "request head too large")
 
         def on_response_complete(self) -> None:
             super().on_response_complete()
@@ -216,6 +250,7 @@ def protocol_class(limits: HttpLimits, base: type[asyncio.Protocol] = AutoHTTPPr
                 if self._head_since is None:
                     self._head_since = time.monotonic()
                     self._head_bytes = False
+                    self._head_size = 0
                     self.guard.waiting[self] = None
                     self._arm(limits.header_timeout_s, self._head_deadline)
                 self._head_bytes = self._head_bytes or got_data
@@ -242,9 +277,15 @@ def protocol_class(limits: HttpLimits, base: type[asyncio.Protocol] = AutoHTTPPr
             self._timer = None
             if self._head_since is None or self.transport.is_closing():
                 return
-            if self._head_bytes:
-                self.transport.write(_TIMEOUT_408)
-            self.guard.note("request head not complete in time")
+            self._answer_and_close(_closing_answer(b"408 Request Timeout", _TIMEOUT_MESSAGE)
+                                   if self._head_bytes else b"",
+                                   "request head not complete in time")
+
+        def _answer_and_close(self, answer: bytes, reason: str) -> None:
+            """Send `answer` (if any), then close once it is flushed; `reason` is counted."""
+            if answer:
+                self.transport.write(answer)
+            self.guard.note(reason)
             self.guard.forget(self)
             self.transport.close()
 

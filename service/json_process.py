@@ -79,12 +79,26 @@ def _forget() -> None:
         _pool = None
 
 
+class RegionsNeeded(Exception):
+    """A v2 request names a shared-memory region: it is decoded in the server, which has the
+    regions (this process has none)."""
+
+
+class _NoRegions:
+    """wire.Regions for this process: naming a region sends the request back."""
+
+    def read(self, name: str, offset: Any, byte_size: Any, what: str) -> bytearray:
+        raise RegionsNeeded()
+
+    def check(self, name: str, offset: Any, byte_size: Any, what: str) -> None:
+        raise RegionsNeeded()
+
+
 def v2_query(body: bytes | bytearray, model: str) -> Any:
-    """A v2 REST request that is all JSON, decoded where no shared-memory region is registered
-    (the caller sends it here only when none is)."""
+    """A v2 REST request that is all JSON; RegionsNeeded where it names a shared-memory
+    region."""
     from mlvq.service import wire
-    from mlvq.service.shared_memory import SharedMemoryRegistry
-    return wire.query_from_v2_rest(model, body, None, SharedMemoryRegistry())
+    return wire.query_from_v2_rest(model, body, None, _NoRegions())
 
 
 def call(fn: Callable[..., T], body: bytes | bytearray, *args: Any) -> T:

@@ -23,7 +23,8 @@ from mlvq.service import json_process, openapi, wire
 from mlvq.service.config import ServiceConfig
 from mlvq.service.core import Core
 from mlvq.service.dataplane import DataPlane
-from mlvq.service.errors import BadRequest, ServiceError, TooLarge, Unauthorized, Unavailable
+from mlvq.service.errors import (BadRequest, ServiceError, TooLarge, Unauthorized, Unavailable,
+                                 UnsupportedMedia)
 from mlvq.service.http_limits import ThrottledLog
 
 logger = logging.getLogger(__name__)
@@ -87,29 +88,31 @@ async def read_body(request: Request, limit: int, take: Callable[[int], None]) -
     PREALLOCATE_BYTES goes into a NumPy buffer of that size, which is address space until
     bytes arrive (in huge pages where the kernel offers them: a 22 MB frame takes about 10 ms
     fewer page faults than in a growing buffer); others grow as they arrive. `take` accounts
-    the bytes held (http_limits.BodyBudget) before they are."""
+    each chunk (http_limits.BodyBudget) as it arrives, before it is kept. A compressed body is
+    refused (415): it would be read as raw rows, and inflating it is a bomb's way in."""
+    encoding = request.headers.get("content-encoding", "identity").strip().lower()
+    if encoding not in ("", "identity"):
+        raise UnsupportedMedia(f"Content-Encoding {wire.shown(encoding)} is not read here; "
+                               "send the body uncompressed")
     length = request.headers.get("content-length")
     n = None
     if length is not None:
         try:
             n = int(length)
         except ValueError:
-            raise BadRequest(f"Content-Length {length!r} is not an integer") from None
+            raise BadRequest(f"Content-Length {wire.shown(length)} is not an integer") from None
         if n > limit:
             raise TooLarge(f"body of {n} bytes is over the limit of {limit} bytes "
                            "(--max-body-bytes); split the request")
-    if n is not None:
-        take(n)
     announced = n is not None and PREALLOCATE_BYTES[0] <= n <= PREALLOCATE_BYTES[1]
     buf: memoryview | bytearray = memoryview(np.empty(n, np.uint8)) if announced else bytearray()
     got = 0
     try:
         async for chunk in request.stream():
+            take(len(chunk))
             if announced:  # the HTTP parser frames the body: no byte past n arrives
                 buf[got:got + len(chunk)] = chunk
             else:
-                if n is None:
-                    take(len(chunk))
                 buf += chunk
             got += len(chunk)
             if got > limit:
@@ -236,7 +239,9 @@ def _error_handlers(app: FastAPI, dataplane: DataPlane) -> None:
         protocol = "v2" if request.url.path.startswith("/v2") else "rest"
         model = request.path_params.get("model") or request.query_params.get("material") or ""
         dataplane.failed(protocol, exc, model)
-        refused.note(f"{request.method} {request.url.path} -> {exc.http_status}", exc.message)
+        # keyed by the route's template, not the path: made-up names must not grow the log
+        route = getattr(request.scope.get("route"), "path", "?")
+        refused.note(f"{request.method} {route} -> {exc.http_status}", _cut(exc.message))
         return error_response(exc)
 
     @app.exception_handler(StarletteHTTPException)
@@ -265,7 +270,7 @@ def _rest_routes(app: FastAPI, dataplane: DataPlane) -> None:
             body = await read_body(request, config.max_body_bytes, take)
             answer = wire.answer_media(request.headers.get("accept"), media)
 
-            def decode() -> wire.Query:
+            def decode(regions: wire.Regions) -> wire.Query:
                 args = (media, dict(request.query_params), request.headers.get("mask-length"))
                 if media == wire.JSON:  # json.loads holds the GIL: a big body is parsed elsewhere
                     return json_process.call(wire.query_from_rest, body, *args)
@@ -321,11 +326,14 @@ def _v2_routes(app: FastAPI, dataplane: DataPlane) -> None:
         with dataplane.bodies.account() as take:
             body = await read_body(request, dataplane.config.max_body_bytes, take)
 
-            def decode() -> wire.Query:
+            def decode(regions: wire.Regions) -> wire.Query:
                 header_length = request.headers.get("inference-header-content-length")
-                if header_length is None and not dataplane.shared_memory.active:  # all JSON
-                    return json_process.call(json_process.v2_query, body, name)
-                return wire.query_from_v2_rest(name, body, header_length, dataplane.shared_memory)
+                if header_length is None and len(body) > json_process.THRESHOLD:  # all JSON
+                    try:
+                        return json_process.call(json_process.v2_query, body, name)
+                    except json_process.RegionsNeeded:  # decoded here, where the regions are
+                        pass
+                return wire.query_from_v2_rest(name, body, header_length, regions)
 
             def encode(query: wire.Query, result: wire.Answer) -> Response:
                 parts, header_length = wire.v2_rest_answer(query, result)
@@ -372,31 +380,40 @@ def _shared_memory_routes(app: FastAPI, dataplane: DataPlane) -> None:
     prefix = "/v2/systemsharedmemory"
 
     @app.get(prefix + "/status")
-    async def status_all() -> list:
-        return dataplane.shared_memory_status()
+    async def status_all(request: Request) -> list:
+        return dataplane.shared_memory_status(_local(request))
 
     @app.get(prefix + "/region/{name}/status")
-    async def status(name: str) -> list:
-        return dataplane.shared_memory_status(name)
+    async def status(name: str, request: Request) -> list:
+        return dataplane.shared_memory_status(_local(request), name)
 
     @app.post(prefix + "/region/{name}/register")
     async def register(name: str, request: Request) -> dict:
         with dataplane.bodies.account() as take:
             body = _json_object(await read_body(request, 1 << 16, take), "register request")
-            host = request.client.host if request.client else ""
             dataplane.register_shared_memory(name, body.get("key"), body.get("offset", 0),
-                                             body.get("byte_size"), _loopback(host))
+                                             body.get("byte_size"), _local(request))
             return {}
 
     @app.post(prefix + "/unregister")
-    async def unregister_all() -> dict:
-        dataplane.unregister_shared_memory()
+    async def unregister_all(request: Request) -> dict:
+        dataplane.unregister_shared_memory(_local(request))
         return {}
 
     @app.post(prefix + "/region/{name}/unregister")
-    async def unregister(name: str) -> dict:
-        dataplane.unregister_shared_memory(name)
+    async def unregister(name: str, request: Request) -> dict:
+        dataplane.unregister_shared_memory(_local(request), name)
         return {}
+
+
+def _local(request: Request) -> bool:
+    """Whether the client is on this host; behind a trusted proxy uvicorn has put the
+    forwarded client's address here."""
+    return _loopback(request.client.host if request.client else "")
+
+
+def _cut(message: str, most: int = 300) -> str:
+    return message if len(message) <= most else message[:most] + "..."
 
 
 def _loopback(host: str) -> bool:

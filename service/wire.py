@@ -40,9 +40,12 @@ class Shared(NamedTuple):
 
 
 class Regions(Protocol):
-    """What decoding needs of the shared-memory registry (shared_memory.py)."""
+    """What decoding needs of the shared-memory registry (shared_memory.py), for one request:
+    `read` copies an input out (and accounts its bytes), `check` tests an output's range."""
 
-    def view(self, name: str, offset: Any, byte_size: Any, what: str) -> memoryview: ...
+    def read(self, name: str, offset: Any, byte_size: Any, what: str) -> bytearray: ...
+
+    def check(self, name: str, offset: Any, byte_size: Any, what: str) -> None: ...
 
 
 @dataclass(frozen=True)
@@ -69,6 +72,16 @@ class Answer(NamedTuple):
     material: str
     rgb: np.ndarray
     quality: str
+
+
+SHOWN_CHARS = 80  # of a client's value echoed in an error
+
+
+def shown(value: Any) -> str:
+    """A client's value as an error message quotes it: repr, cut to SHOWN_CHARS (a 1 MB header
+    must not come back in the answer, nor go into the log)."""
+    text = repr(value)
+    return text if len(text) <= SHOWN_CHARS else f"{text[:SHOWN_CHARS]}... ({len(text)} chars)"
 
 
 def query(coords: np.ndarray, *, material: str | None = None, quality: Any = None,
@@ -102,7 +115,7 @@ def query(coords: np.ndarray, *, material: str | None = None, quality: Any = Non
 def check_quality(quality: Any) -> str | None:
     """A preset or "auto" (the fastest preset within max_error, see kernels.calibration)."""
     if quality is not None and (not isinstance(quality, str) or quality not in QUALITIES):
-        raise BadRequest(f"unknown quality {quality!r} (one of: {', '.join(QUALITIES)})")
+        raise BadRequest(f"unknown quality {shown(quality)} (one of: {', '.join(QUALITIES)})")
     return quality
 
 
@@ -111,12 +124,12 @@ def _max_error(value: Any, quality: str | None) -> float | None:
     if value is None:
         return None
     if quality != AUTO:
-        raise BadRequest(f"max_error applies to quality 'auto' only, not {quality!r}")
+        raise BadRequest(f"max_error applies to quality 'auto' only, not {shown(quality)}")
     if isinstance(value, str):
         try:
             value = float(value)
         except ValueError:
-            raise BadRequest(f"max_error {value!r} is not a number") from None
+            raise BadRequest(f"max_error {shown(value)} is not a number") from None
     try:
         return check_max_error(value)
     except InvalidInput as exc:
@@ -126,7 +139,7 @@ def _max_error(value: Any, quality: str | None) -> float | None:
 def check_layout(layout: Any) -> str:
     layout = pm.ANGLES if layout is None or layout == "" else layout
     if not isinstance(layout, str) or layout not in pm.LAYOUT_WIDTH:
-        raise BadRequest(f"unknown layout {layout!r} (one of: {', '.join(pm.LAYOUT_WIDTH)})")
+        raise BadRequest(f"unknown layout {shown(layout)} (one of: {', '.join(pm.LAYOUT_WIDTH)})")
     return layout
 
 
@@ -211,8 +224,8 @@ def body_media(content_type: str | None) -> str:
         return OCTETS
     media = _media(content_type)
     if media is None:
-        raise UnsupportedMedia(f"Content-Type {content_type!r} is not a body this route reads; "
-                               f"send {OCTETS} (float32 rows), {NPY} or {JSON}")
+        raise UnsupportedMedia(f"Content-Type {shown(content_type)} is not a body this route "
+                               f"reads; send {OCTETS} (float32 rows), {NPY} or {JSON}")
     return media
 
 
@@ -392,8 +405,10 @@ def split_mask(body: memoryview, mask_length: str | None) -> tuple[np.ndarray | 
     """`Mask-Length: N`: the body's first N bytes are the coverage mask, one byte per row."""
     if mask_length is None:
         return None, body
-    if not (mask_length.isascii() and mask_length.isdigit()) or int(mask_length) > len(body):
-        raise BadRequest(f"Mask-Length {mask_length!r} must be a byte count within the "
+    # more digits than any body has bytes: int() of 60 000 digits raises (and is slow)
+    if not (mask_length.isascii() and mask_length.isdigit()) or len(mask_length) > 20 \
+            or int(mask_length) > len(body):
+        raise BadRequest(f"Mask-Length {shown(mask_length)} must be a byte count within the "
                          f"{len(body)}-byte body")
     n = int(mask_length)
     return np.frombuffer(body[:n], np.uint8), body[n:]
@@ -421,7 +436,7 @@ def _str_param(params: Any, key: str) -> str | None:
         return None
     v = _param_value(params[key])
     if not isinstance(v, str):
-        raise BadRequest(f"parameter {key!r} must be a string, got {v!r}")
+        raise BadRequest(f"parameter {key!r} must be a string, got {shown(v)}")
     return v
 
 
@@ -476,7 +491,8 @@ def _shared(params: Any, what: str) -> Shared | None:
         raise BadRequest(f"{what}: shared_memory_region must be a string")
     for key, value in (("shared_memory_byte_size", size), ("shared_memory_offset", offset)):
         if isinstance(value, bool) or not isinstance(value, int) or value < 0:
-            raise BadRequest(f"{what}: {key} must be a non-negative integer, got {value!r}")
+            raise BadRequest(f"{what}: {key} must be a non-negative integer, "
+                             f"got {shown(value)}")
     return Shared(region, size, offset)
 
 
@@ -492,11 +508,12 @@ def query_from_v2(model: str, inputs: list[tuple[str, str, tuple[int, ...], Any,
     arrays: dict[str, np.ndarray] = {}
     for name, datatype, shape, data, raw, tparams in inputs:
         if name not in (INPUT, MASK_INPUT):
-            raise BadRequest(f"unknown input {name!r} (this model takes {INPUT} FP32 "
+            raise BadRequest(f"unknown input {shown(name)} (this model takes {INPUT} FP32 "
                              f"{_widths()} and optionally {MASK_INPUT} BOOL [N])")
         want = "FP32" if name == INPUT else "BOOL"
         if datatype != want:
-            raise BadRequest(f"input {name} has datatype {datatype!r}; this model takes {want}")
+            raise BadRequest(f"input {name} has datatype {shown(datatype)}; "
+                             f"this model takes {want}")
         if name == INPUT:  # before any data is read: the shape sizes what is allocated
             if len(shape) != 2 or shape[1] not in pm.LAYOUT_WIDTH.values():
                 raise BadRequest(f"input {INPUT} has shape {list(shape)}; expected {_widths()}")
@@ -510,7 +527,7 @@ def query_from_v2(model: str, inputs: list[tuple[str, str, tuple[int, ...], Any,
             if shared.byte_size != need:
                 raise BadRequest(f"input {name}: shared_memory_byte_size is {shared.byte_size}; "
                                  f"shape {list(shape)} of {datatype} needs {need}")
-            raw = regions.view(shared.region, shared.offset, shared.byte_size, f"input {name}")
+            raw = regions.read(shared.region, shared.offset, shared.byte_size, f"input {name}")
         arrays[name] = _tensor_array(name, datatype, shape, data, raw)
     if INPUT not in arrays:
         raise BadRequest(f"request has no input {INPUT}")
@@ -519,13 +536,13 @@ def query_from_v2(model: str, inputs: list[tuple[str, str, tuple[int, ...], Any,
     binary, output_region = binary_default, None
     for name, oparams in outputs:
         if name != OUTPUT:
-            raise BadRequest(f"unknown output {name!r} (this model answers {OUTPUT})")
+            raise BadRequest(f"unknown output {shown(name)} (this model answers {OUTPUT})")
         if "binary_data" in oparams:
             binary = bool(_param_value(oparams["binary_data"]))
         output_region = _shared(oparams, f"output {name}")
         if output_region is not None:  # registered and in range, before any work
-            regions.view(output_region.region, output_region.offset, output_region.byte_size,
-                         f"output {name}")
+            regions.check(output_region.region, output_region.offset, output_region.byte_size,
+                          f"output {name}")
     return query(coords, material=model, quality=quality, layout=layout_param or inferred,
                  mask=arrays.get(MASK_INPUT), id=req_id, binary_output=binary,
                  output_region=output_region, max_error=max_error)
@@ -540,7 +557,7 @@ def query_from_v2_rest(model: str, body: bytes | bytearray, header_length: str |
         try:
             hlen = int(header_length)
         except ValueError:
-            raise BadRequest(f"Inference-Header-Content-Length {header_length!r} is not an "
+            raise BadRequest(f"Inference-Header-Content-Length {shown(header_length)} is not an "
                              "integer") from None
         if not 0 < hlen <= len(mv):
             raise BadRequest(f"Inference-Header-Content-Length {hlen} is outside the body "
@@ -570,7 +587,7 @@ def query_from_v2_rest(model: str, body: bytes | bytearray, header_length: str |
             size = tparams["binary_data_size"]
             if not isinstance(size, int) or isinstance(size, bool) or size < 0 \
                     or offset + size > len(binary):
-                raise BadRequest(f"input {name}: binary_data_size {size!r} runs past the "
+                raise BadRequest(f"input {name}: binary_data_size {shown(size)} runs past the "
                                  f"{len(binary)} binary bytes after the header")
             raw = binary[offset:offset + size]
             offset += size

@@ -13,6 +13,7 @@ import io
 import json
 import logging
 import os
+import re
 import resource
 import selectors
 import socket
@@ -310,8 +311,9 @@ def test_grpc_port_closes_unfinished_handshakes_and_caps_its_connections(tmp_pat
 
 def test_bodies_in_flight_share_one_budget(tmp_path):
     """Many big bodies at once, each within --max-body-bytes, cannot take the server's memory:
-    a body that would pass --max-inflight-bytes is refused (503, Retry-After) before it is
-    read, and is answered once the bytes held before it are given back."""
+    a body whose bytes would pass --max-inflight-bytes is refused (503, Retry-After) as they
+    arrive, without saying how much is held, and one is answered once the bytes held before it
+    are given back."""
     path, _ = write_material_set(tmp_path)
     rows = 20_000  # 480 000 bytes a body
     x = random_coords(rows, seed=5)
@@ -319,18 +321,45 @@ def test_bodies_in_flight_share_one_budget(tmp_path):
                              max_inflight_bytes=800_000)) as server:
         slow = socket.create_connection(("127.0.0.1", server.config.port))
         slow.sendall(b"POST /evaluate?material=first HTTP/1.1\r\nHost: x\r\n"
-                     b"Content-Length: %d\r\n\r\n" % x.nbytes + x.tobytes()[:1000])
-        time.sleep(0.3)  # its 480 000 bytes are held now
+                     b"Content-Length: %d\r\n\r\n" % x.nbytes + x.tobytes()[:-1000])
+        deadline = time.monotonic() + 5
+        while server.app.state.dataplane.bodies.held < x.nbytes - 1000:  # arrived, held
+            assert time.monotonic() < deadline, server.app.state.dataplane.bodies.held
+            time.sleep(0.01)
         refused = httpx.post(server.url + "/evaluate?material=first", content=x.tobytes())
         assert refused.status_code == 503 and "Retry-After" in refused.headers
-        assert "--max-inflight-bytes" in refused.json()["error"]
+        error = refused.json()["error"]
+        assert "--max-inflight-bytes" in error and not re.search(r"\d{3}", error), error
         assert httpx.get(server.url + "/v2/health/ready").status_code == 200
-        slow.sendall(x.tobytes()[1000:])
+        slow.sendall(x.tobytes()[-1000:])
         assert read_response(slow).startswith(b"HTTP/1.1 200")
         slow.close()
         ok = httpx.post(server.url + "/evaluate?material=first", content=x.tobytes())
         assert ok.status_code == 200 and len(ok.content) == 12 * rows
         assert server.app.state.dataplane.bodies.held == 0
+
+
+def test_announced_bodies_that_never_arrive_hold_no_budget(tmp_path):
+    """Twelve connections announce bodies of --max-body-bytes and send almost nothing: they
+    hold only the bytes that came (before: every body request got 503 until they timed out)."""
+    path, _ = write_material_set(tmp_path)
+    x = random_coords(20_000, seed=5)
+    with ServerThread(config(materials=[str(path)], max_body_bytes=600_000,
+                             max_inflight_bytes=800_000, body_timeout_s=30)) as server:
+        idle = []
+        for _ in range(12):
+            c = socket.create_connection(("127.0.0.1", server.config.port))
+            c.sendall(b"POST /evaluate?material=first HTTP/1.1\r\nHost: x\r\n"
+                      b"Content-Length: 600000\r\n\r\n" + bytes(12))
+            idle.append(c)
+        time.sleep(0.3)
+        try:
+            ok = httpx.post(server.url + "/evaluate?material=first", content=x.tobytes())
+            assert ok.status_code == 200, ok.text
+            assert server.app.state.dataplane.bodies.held <= 12 * 12
+        finally:
+            for c in idle:
+                c.close()
 
 
 def test_a_flood_of_bad_requests_is_one_log_line(tmp_path, caplog):
