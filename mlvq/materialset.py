@@ -48,6 +48,8 @@ _ARCHIVE_ERRORS = (zipfile.BadZipFile, zipfile.LargeZipFile, OSError, EOFError, 
 _PARSE_ERRORS = (ValueError, RecursionError, MemoryError)
 _MAX_HEADER_DEPTH = 64  # header.json nests 3 levels; informative keys may add a few
 NPY_MAX_HEADER = 4096  # a .npy header of a plain 2-D array is under 128 bytes
+FLOAT32_MAX = float(np.finfo(np.float32).max)
+CHAIN_HEADROOM = 64.0  # a decode's sums over taps (weights adding to 1) and its colour matrix
 _READ_CHUNK = 1 << 20
 
 
@@ -180,6 +182,20 @@ class MaterialSet:
             raise KeyError(f"unknown material {name!r} (this set has: {known})") from None
 
     # -- validation --------------------------------------------------------------------------
+    def _check_scale_chain(self, mat: Material) -> None:
+        """The scales one decode multiplies together (rgb, P6, P4, P3, P2, and a P1 value)
+        must stay within float32, where the kernel computes: each finite though it is, 3e38
+        twice is Inf in every answer. In float64 here; CHAIN_HEADROOM covers the sums over
+        taps and the colour matrix."""
+        chain = abs(mat.rgb_scale) * float(np.max(np.abs(self.p1), initial=0.0))
+        for arr in (mat.p6_scale, self.p4_scale, self.p3_scale, self.p2_scale):
+            chain *= float(np.max(arr, initial=0.0))
+        if chain > FLOAT32_MAX / CHAIN_HEADROOM:
+            raise MLVQFormatError(f"materials/{mat.name}/p6_scale.npy", (
+                f"material {mat.name!r}: rgb_scale times the largest P6, P4, P3 and P2 scales "
+                f"and P1 value is {chain:.3g}, past float32's range (the kernel computes in "
+                f"float32; at most {FLOAT32_MAX / CHAIN_HEADROOM:.3g})"))
+
     def validate(self) -> None:
         """Check everything docs/specification.md section 5 requires; raise MLVQFormatError on the first fault."""
         if self.color_model not in COLOR_MODELS:
@@ -207,6 +223,10 @@ class MaterialSet:
             raise MLVQFormatError("header.json", "lists no materials")
         for mat in self.materials.values():
             _validate_material(mat, dims["N4"])
+        for name in ("p4_scale", "p3_scale", "p2_scale"):
+            _check_scale(f"{name}.npy", self.codebook(name))
+        for mat in self.materials.values():
+            self._check_scale_chain(mat)
         # every index in range of the level it points to
         _check_range("p4_index.npy", self.p4_index, self.p3_index.shape[0], "p3_index.npy")
         _check_range("p3_index.npy", self.p3_index, self.m.shape[0], "m.npy")
@@ -592,6 +612,14 @@ def _check_array(member: str, arr: Any, dtype: str, rows: int | None, cols: int)
         raise MLVQFormatError(member, f"holds a non-finite value at {tuple(int(i) for i in bad)}")
 
 
+def _check_scale(member: str, arr: np.ndarray) -> None:
+    """Scales weigh decoded values: a negative one turns radiance into negative RGB."""
+    if arr.size and float(arr.min()) < 0:
+        bad = np.argwhere(arr < 0)[0]
+        raise MLVQFormatError(member, f"holds a negative scale {float(arr[tuple(bad)])!r} at "
+                              f"{tuple(int(i) for i in bad)}")
+
+
 def _check_range(member: str, arr: np.ndarray, n: int, target: str) -> None:
     if arr.size and int(arr.max()) >= n:
         bad = np.argwhere(arr >= n)[0]
@@ -612,6 +640,8 @@ def _validate_material(mat: Material, n4: int) -> None:
                               "at least 1 x 1 and at most 65536 x 65536")
     _check_array(base + "p6_index.npy", mat.p6_index, "uint32", h, w)
     _check_array(base + "p6_scale.npy", mat.p6_scale, "float32", h, w)
-    if not np.isfinite(mat.rgb_scale):
-        raise MLVQFormatError("header.json", f"material {mat.name!r} rgb_scale is not finite")
+    _check_scale(base + "p6_scale.npy", mat.p6_scale)
+    if not np.isfinite(mat.rgb_scale) or mat.rgb_scale < 0:
+        raise MLVQFormatError("header.json", f"material {mat.name!r} rgb_scale must be finite "
+                              f"and not negative, got {mat.rgb_scale!r}")
     _check_range(base + "p6_index.npy", mat.p6_index, n4, "p4_index.npy")

@@ -381,6 +381,14 @@ CASES = [
     ("Inf p1", set_value("p1.npy", np.inf), "p1.npy", NONFINITE),
     ("NaN c", set_value("c.npy", np.nan, (0, 1)), "c.npy", NONFINITE),
     ("-Inf c", set_value("c.npy", -np.inf), "c.npy", NONFINITE),
+    # scales: never negative, and their product within float32, where the kernel computes
+    ("negative p4_scale", set_value("p4_scale.npy", -0.5), "p4_scale.npy", "negative scale"),
+    ("negative p2_scale", set_value("p2_scale.npy", -1e-3, (1, 2)), "p2_scale.npy",
+     "negative scale"),
+    ("negative p6_scale", set_value(P6S, -1.0, (0, 0)), P6S, "negative scale"),
+    ("rgb_scale negative", material_key(0, "rgb_scale", -1.0), HEADER, r"rgb_scale.*negative"),
+    ("rgb_scale 3e38", material_key(0, "rgb_scale", 3e38), P6S, r"past float32's range"),
+    ("p3_scale 3e38", set_value("p3_scale.npy", 3e38), P6S, r"past float32's range"),
     # missing members
     *[(f"missing {n}.npy", drop(f"{n}.npy"), f"{n}.npy", MISSING) for n in CODEBOOK_NAMES],
     ("missing first p6_index", drop(P6I), P6I, MISSING),
