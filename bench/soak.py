@@ -1,7 +1,8 @@
 """`mlvq bench soak`: `mlvq serve` under a long mixed load, every answer checked, its memory
 watched. 32 clients (each on its own keep-alive connection) send requests of 1 to 100 000 rows
-as raw float32, .npy, JSON and v2 binary bodies, with malformed requests mixed in (each must get
-its 4xx and disturb nobody). Every 200 is compared with the float64 reference; the server's RSS
+as raw float32, .npy, JSON and v2 binary bodies, with malformed requests and attacks mixed in
+(each must get its 4xx and disturb nobody: compressed bodies, huge header values and heads,
+made-up long names, symlinked shared-memory keys, reloads without the write permission). Every 200 is compared with the float64 reference; the server's RSS
 is sampled every second and printed at the start, the peak and the end. After warm-up it must be
 flat: the baseline is the RSS when warm-up ends, and the throughput of the first interval.
 
@@ -16,6 +17,7 @@ from __future__ import annotations
 import argparse
 import http.client
 import json
+import os
 import random
 import tempfile
 import threading
@@ -39,6 +41,7 @@ SIZES = (1, 10, 100, 1_000, 10_000, 100_000)
 WEIGHTS = (3, 3, 3, 3, 2, 1)  # small requests are the common case; big ones come too
 BODIES = ("octets", "npy", "json", "v2")
 BAD_SHARE = 0.05
+HEAD_BOMB_BYTES = 300_000  # a header past the 64 KiB head limit, whatever the read sizes
 
 
 @dataclass
@@ -92,13 +95,25 @@ def answer_rgb(kind: str, headers: http.client.HTTPMessage, data: bytes, rows: i
     return np.frombuffer(data, np.float32).reshape(rows, 3)
 
 
-def bad_requests(material: str) -> list[tuple[str, bytes, dict[str, str], int]]:
-    """Malformed requests and the status each must get."""
+def bad_requests(material: str, set_name: str, symlink_key: str
+                 ) -> list[tuple[str, bytes, dict[str, str], int]]:
+    """Malformed requests and attacks, and the status each must get (`symlink_key`: a
+    shared-memory key that is a symlink to a file outside /dev/shm)."""
     x = random_coords(8, seed=7)
     raw = x.tobytes()
     nan = x.copy()
     nan[3, 2] = np.nan
+    register = "/v2/systemsharedmemory/region/soak/register"
     return [
+        # issue 21: compressed, echoed, long-named, symlinked, reloaded, endless heads
+        (f"/evaluate?material={material}", raw, {"Content-Encoding": "gzip"}, 415),
+        (f"/evaluate?material={material}", raw, {"Mask-Length": "9" * 30_000}, 400),
+        ("/evaluate?material=" + "n" * 30_000, raw, {}, 404),
+        (register, b'{"key": 5, "byte_size": 8}', {"Content-Type": "application/json"}, 400),
+        (register, json.dumps({"key": symlink_key, "byte_size": 8}).encode(),
+         {"Content-Type": "application/json"}, 400),
+        (f"/v2/repository/models/{set_name}/load", b"{}", {}, 403),
+        (f"/evaluate?material={material}", raw, {"X-Pad": "a" * HEAD_BOMB_BYTES}, 431),
         (f"/evaluate?material={material}", raw[:-5], {"Content-Type": "application/octet-stream"}, 400),
         (f"/evaluate?material={material}", nan.tobytes(), {}, 400),
         ("/evaluate?material=nosuch", raw, {}, 404),
@@ -133,14 +148,17 @@ def client(port: int, material: str, pool: list, bad: list, tally: Tally, stop: 
             data = response.read()
         except (OSError, http.client.HTTPException) as exc:
             with tally.lock:
-                tally.lost.append(f"{kind} {path}: {type(exc).__name__}: {exc}")
+                if status == 431:  # closed while the rest of the head was sent: as due
+                    tally.refused_as_expected += 1
+                else:
+                    tally.lost.append(f"{kind} {path[:200]}: {type(exc).__name__}: {exc}")
             conn.close()
             conn = http.client.HTTPConnection("127.0.0.1", port, timeout=120)
             continue
         took = time.perf_counter() - t0
         problem = None
         if response.status != status:
-            problem = ("lost", f"{kind} {path}: HTTP {response.status} (expected {status}): "
+            problem = ("lost", f"{kind} {path[:200]}: HTTP {response.status} (expected {status}): "
                                f"{data[:200]!r}")
         elif x is not None:
             got = answer_rgb(kind, response.headers, data, len(x))
@@ -175,6 +193,8 @@ def run(args: argparse.Namespace) -> int:
     with tempfile.TemporaryDirectory() as tmp:
         material_path, material = bench_material(args.material, Path(tmp))
         pool = coordinate_pool(MaterialSet.read(material_path), material)
+        symlink = Path(f"/dev/shm/mlvq_soak_{os.getpid()}")  # to a file outside /dev/shm
+        symlink.symlink_to(material_path.resolve())
         server = Server(material_path, args.backend, args.device, args.serve_arg or [])
         log_lines: list[int] = [0]
         # the server logs each refused request: a pipe nobody reads fills, and its log call
@@ -182,10 +202,12 @@ def run(args: argparse.Namespace) -> int:
         drain = threading.Thread(target=_drain, args=(server.proc.stderr, log_lines), daemon=True)
         drain.start()
         try:
-            result = soak(server, material, pool, args)
+            bad = bad_requests(material, material_path.stem, "/" + symlink.name)
+            result = soak(server, material, pool, bad, args)
         finally:
             server.stop()
             drain.join(10)
+            symlink.unlink()
         result["server_log_lines"] = log_lines[0]
     result.update(backend=args.backend, material=material, material_file=material_path.name)
     if args.json:
@@ -193,7 +215,8 @@ def run(args: argparse.Namespace) -> int:
     return 0 if result["passed"] else 1
 
 
-def soak(server: Server, material: str, pool: list, args: argparse.Namespace) -> dict:
+def soak(server: Server, material: str, pool: list, bad: list,
+         args: argparse.Namespace) -> dict:
     table = Table(COLUMNS)
     pid = server.proc.pid
     rss_start = rss_bytes(pid)
@@ -201,7 +224,6 @@ def soak(server: Server, material: str, pool: list, args: argparse.Namespace) ->
                f"backend {args.backend}; sizes {SIZES}, bodies {BODIES}, {BAD_SHARE:.0%} "
                f"malformed; server RSS at start {rss_start / 2**20:.0f} MB")
     tally, stop = Tally(), threading.Event()
-    bad = bad_requests(material)
     threads = [threading.Thread(target=client, args=(server.port, material, pool, bad, tally,
                                                      stop, k), daemon=True)
                for k in range(args.clients)]

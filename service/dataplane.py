@@ -12,6 +12,7 @@ without a token) and anything else (which needs the token when one is set).
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import hmac
 import time
 from typing import Any, Awaitable, Callable, TypeVar
@@ -24,7 +25,8 @@ from mlvq.kernels.calibration import QUALITIES
 from mlvq.service import json_process, wire
 from mlvq.service.config import ServiceConfig
 from mlvq.service.core import Core
-from mlvq.service.errors import BadRequest, Forbidden, NotFound, ServiceError, Unauthorized
+from mlvq.service.errors import (BadRequest, Forbidden, NotFound, ServiceError, Unauthorized,
+                                 Unavailable)
 from mlvq.service.http_limits import BodyBudget
 from mlvq.service.metrics import Metrics
 from mlvq.service.shared_memory import RequestRegions, SharedMemoryRegistry
@@ -44,6 +46,7 @@ class DataPlane:
         self._expected = f"Bearer {core.config.token}".encode() if core.config.token else None
         self.shared_memory = SharedMemoryRegistry()
         self.bodies = BodyBudget(core.config.inflight_budget, core.config.retry_after_s)
+        self._stopped = asyncio.Event()  # set by `drain`
 
     @property
     def config(self) -> ServiceConfig:
@@ -180,11 +183,41 @@ class DataPlane:
         self.shared_memory.write(region.region, region.offset, memoryview(rgb).cast("B"),
                                  f"output {wire.OUTPUT}")
 
+    # -- stopping -----------------------------------------------------------------------------
+    def drain(self, after_s: float) -> None:
+        """The server is stopping (on the event loop): inference requests still unanswered
+        after `after_s` get 503 / UNAVAILABLE with Retry-After, where the transport's graceful
+        timeout would cancel them into a bare 500 or CANCELLED."""
+        asyncio.get_running_loop().call_later(after_s, self._stopped.set)
+
+    async def _unless_stopped(self, work: Awaitable[T]) -> T:
+        task = asyncio.ensure_future(work)
+        stopped = asyncio.ensure_future(self._stopped.wait())
+        try:
+            await asyncio.wait({task, stopped}, return_when=asyncio.FIRST_COMPLETED)
+        finally:
+            stopped.cancel()
+        if not task.done():
+            task.cancel()
+            with contextlib.suppress(asyncio.CancelledError, Exception):
+                await task
+            raise Unavailable("the server is shutting down; retry (another replica, or this "
+                              "one once it is back)", self.config.retry_after_s)
+        return task.result()
+
     # -- inference ----------------------------------------------------------------------------
     async def infer(self, protocol: str, decode: Callable[[wire.Regions], wire.Query], size: int,
                     encode: Callable[[wire.Query, wire.Answer], T],
                     started: float | None = None,
                     guard: Callable[[Awaitable[Any]], Awaitable[Any]] | None = None) -> T:
+        """`_infer`, answered 503 / UNAVAILABLE if the server stops first (`drain`)."""
+        return await self._unless_stopped(self._infer(protocol, decode, size, encode, started,
+                                                      guard))
+
+    async def _infer(self, protocol: str, decode: Callable[[wire.Regions], wire.Query],
+                     size: int, encode: Callable[[wire.Query, wire.Answer], T],
+                     started: float | None,
+                     guard: Callable[[Awaitable[Any]], Awaitable[Any]] | None) -> T:
         """Decode (off the event loop above OFFLOAD_BYTES), evaluate, encode, observe.
         `decode` reads shared-memory inputs through the regions it is given, which account
         them in the in-flight budget until the answer is encoded. `started` is when the

@@ -30,6 +30,7 @@ from mlvq.service.http_limits import ThrottledLog
 logger = logging.getLogger(__name__)
 
 PROBE_PATHS = {"/v2/health/live": "live", "/v2/health/ready": "ready"}  # dataplane operations
+GRPC_GRACE_S = 2.0  # at shutdown, for gRPC calls in flight
 
 
 class PartsResponse(Response):
@@ -219,7 +220,8 @@ def _lifespan(dataplane: DataPlane):
         finally:
             core.ready = False
             if grpc_server is not None:
-                await grpc_server.stop(grace=2.0)
+                dataplane.drain(GRPC_GRACE_S / 2)  # UNAVAILABLE, not CANCELLED at the grace
+                await grpc_server.stop(grace=GRPC_GRACE_S)
             await asyncio.get_running_loop().run_in_executor(None, core.stop)
             dataplane.shared_memory.close()
     return lifespan

@@ -121,10 +121,23 @@ def listen(host: str, port: int, backlog: int) -> socket.socket:
         raise MLVQError(f"cannot listen on {host}:{port}: {reason}") from None
 
 
+GRACEFUL_SHUTDOWN_S = 5.0  # uvicorn waits this long for answers, then cancels (a bare 500)
+_DRAIN_MARGIN_S = 1.0  # ... so the dataplane answers what is left 503 this much earlier
+
+
 def _uvicorn_config(app: Any, limits: HttpLimits) -> uvicorn.Config:
     return uvicorn.Config(app, log_config=None, access_log=False, lifespan="on",
-                          timeout_graceful_shutdown=5, http=protocol_class(limits),
-                          backlog=limits.backlog)
+                          timeout_graceful_shutdown=GRACEFUL_SHUTDOWN_S,
+                          http=protocol_class(limits), backlog=limits.backlog)
+
+
+class DrainingServer(uvicorn.Server):
+    """uvicorn's server, telling the dataplane when shutdown begins (SIGTERM or should_exit),
+    so that requests its graceful timeout would cancel get a 503 with Retry-After instead."""
+
+    async def shutdown(self, sockets: Any = None) -> None:
+        self.config.app.state.dataplane.drain(GRACEFUL_SHUTDOWN_S - _DRAIN_MARGIN_S)
+        await super().shutdown(sockets)
 
 
 def serve(config: ServiceConfig) -> None:
@@ -143,7 +156,7 @@ def serve(config: ServiceConfig) -> None:
     except BaseException:
         sock.close()
         raise
-    server = uvicorn.Server(_uvicorn_config(app, limits))
+    server = DrainingServer(_uvicorn_config(app, limits))
     listener = log_off_the_event_loop()
     try:
         server.run(sockets=[sock])
@@ -173,7 +186,7 @@ class ServerThread:
         self.app = create_app(self.config)
         uconfig = _uvicorn_config(self.app, limits)
         self.guard = uconfig.http.guard  # what the connection limits closed, for tests
-        self.server = uvicorn.Server(uconfig)
+        self.server = DrainingServer(uconfig)
         self.thread = threading.Thread(target=self.server.run, kwargs={"sockets": [self.socket]},
                                        name="mlvq-uvicorn", daemon=True)
 

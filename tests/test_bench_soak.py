@@ -21,3 +21,34 @@ def test_soak_smoke(tmp_path, capsys):
     assert len(result["intervals"]) >= 2
     text = capsys.readouterr().out
     assert "RSS start" in text and "answers checked against the float64 reference" in text
+
+
+def test_every_malformed_class_gets_its_status(tmp_path):
+    """The soak's malformed requests and attacks, each once against `mlvq serve`: the status
+    the soak expects of it (or, for the endless head, a close while it is still sent)."""
+    import http.client
+    import os
+    from pathlib import Path
+
+    from mlvq.bench.service import Server
+    from mlvq.bench.soak import bad_requests
+    from mlvq.materialset import default_material_path
+
+    symlink = Path(f"/dev/shm/mlvq_soak_test_{os.getpid()}")
+    symlink.symlink_to(default_material_path())
+    server = Server(default_material_path(), "numpy", None, [])
+    try:
+        for path, body, headers, status in bad_requests("default", "default",
+                                                        "/" + symlink.name):
+            conn = http.client.HTTPConnection("127.0.0.1", server.port, timeout=30)
+            try:
+                conn.request("POST", path, body=body, headers=headers)
+                got = conn.getresponse().status
+            except OSError:
+                got = 431 if status == 431 else None
+            finally:
+                conn.close()
+            assert got == status, (path[:80], headers.keys(), got, status)
+    finally:
+        server.stop()
+        symlink.unlink()

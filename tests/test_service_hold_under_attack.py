@@ -10,6 +10,7 @@ from __future__ import annotations
 import json
 import logging
 import os
+import signal
 import socket
 import threading
 import time
@@ -396,3 +397,40 @@ def test_refused_requests_with_long_names_make_short_log_lines(served, caplog):
     lines = [r.getMessage() for r in caplog.records if "refused requests" in r.getMessage()]
     assert all(len(line) < 3000 for line in lines), lines
     assert "/v2/models/{model}/infer" in lines[0]
+
+
+def test_requests_cut_by_sigterm_get_503_not_500():
+    """At SIGTERM uvicorn waits 5 s for answers, then cancels what is left into a bare 500:
+    big JSON bodies queued behind the parse process got 500. Now what is unanswered a second
+    before that gets 503 with Retry-After (a client retries elsewhere)."""
+    from mlvq.materialset import default_material_path
+    x = random_coords(60_000, seed=5)
+    body = json.dumps({"material": "default", "coords": x.tolist()}).encode()
+    server = Server(default_material_path(), "numpy", None, ["--max-body-bytes", str(64 << 20)])
+    answers: list[httpx.Response] = []
+    started = threading.Barrier(13)
+
+    def client() -> None:
+        with httpx.Client(timeout=30) as http:
+            started.wait()
+            try:
+                answers.append(http.post(f"http://127.0.0.1:{server.port}/evaluate",
+                                         content=body, headers=headers))
+            except httpx.TransportError:
+                pass  # refused once the port closed
+
+    headers = {"Accept": "application/json", "Content-Type": "application/json"}
+    clients = [threading.Thread(target=client) for _ in range(12)]
+    for t in clients:
+        t.start()
+    started.wait()
+    time.sleep(1.0)  # every body sent, most queued for the parse process
+    server.proc.send_signal(signal.SIGTERM)
+    for t in clients:
+        t.join(60)
+    server.proc.wait(30)
+    statuses = sorted(r.status_code for r in answers)
+    assert statuses and set(statuses) <= {200, 503}, statuses
+    for r in answers:
+        if r.status_code == 503:
+            assert "shutting down" in r.json()["error"] and "Retry-After" in r.headers
