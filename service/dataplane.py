@@ -195,6 +195,9 @@ class DataPlane:
         stopped = asyncio.ensure_future(self._stopped.wait())
         try:
             await asyncio.wait({task, stopped}, return_when=asyncio.FIRST_COMPLETED)
+        except asyncio.CancelledError:  # the caller went away: so does its work
+            task.cancel()
+            raise
         finally:
             stopped.cancel()
         if not task.done():

@@ -31,7 +31,8 @@ from mlvq.service.rest import create_app
 
 logger = logging.getLogger(__name__)
 
-_M_MMAP_THRESHOLD = -3  # mallopt's parameter number (malloc.h)
+_M_MMAP_THRESHOLD, _M_ARENA_MAX = -3, -8  # mallopt's parameter numbers (malloc.h)
+_ARENAS = 2  # glibc's default is 8 per core
 _LOG_QUEUE = 10_000  # records waiting to be written, at most
 
 
@@ -81,12 +82,15 @@ def release_freed_memory() -> None:
     """Make glibc serve every allocation of 1 MiB or more (arrays, bodies) from its own mapping,
     returned to the system when freed. Its default threshold rises to 32 MiB after the first
     large free, after which freed arrays stay in the process: an unloaded material set's memory
-    never came back."""
+    never came back. And keep glibc to _ARENAS heaps: gRPC's, the executor's and the device's
+    threads each took an arena of their own, where freed messages below the threshold stayed
+    (6 000 cancelled 480 KB calls: 125 -> 686 MiB held, with two arenas 287 MiB)."""
     try:
         libc = ctypes.CDLL("libc.so.6")
     except OSError:  # not glibc
         return
     libc.mallopt(_M_MMAP_THRESHOLD, 1 << 20)
+    libc.mallopt(_M_ARENA_MAX, _ARENAS)
 
 
 def connection_limits(config: ServiceConfig) -> tuple[ServiceConfig, HttpLimits]:

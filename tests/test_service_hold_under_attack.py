@@ -434,3 +434,35 @@ def test_requests_cut_by_sigterm_get_503_not_500():
     for r in answers:
         if r.status_code == 503:
             assert "shutting down" in r.json()["error"] and "Retry-After" in r.headers
+
+
+def test_memory_of_cancelled_calls_comes_back(material):
+    """The attack: 9 000 cancelled calls left RSS at 866 MiB (from 211): each of gRPC's and the
+    executor's threads kept a glibc arena of its own, where the freed messages stayed. Against
+    `mlvq serve`: 2 400 ModelInfer calls of 480 KB that time out at once, from 8 threads,
+    hold < 200 MiB (about 80 here; before: 364 and 421 in two runs, 450 after 6 400 calls)."""
+    from concurrent.futures import ThreadPoolExecutor
+    grpc_port = free_port()
+    server = Server(material, "numpy", None, ["--grpc-port", str(grpc_port)])
+    request = infer_request(random_coords(ROWS, seed=3))
+
+    def calls(n: int) -> None:
+        with grpc.insecure_channel(f"127.0.0.1:{grpc_port}") as channel:
+            infer = infer_method(channel)
+            for _ in range(n):
+                with pytest.raises(grpc.RpcError):
+                    infer(request, timeout=0.02)
+
+    def rss_mib() -> float:
+        status = Path(f"/proc/{server.proc.pid}/status").read_text()
+        return int(status.split("VmRSS:")[1].split()[0]) / 1024
+
+    try:
+        with ThreadPoolExecutor(8) as pool:
+            list(pool.map(calls, [1] * 8))
+            warm = rss_mib()
+            list(pool.map(calls, [300] * 8))
+        grown = rss_mib() - warm
+    finally:
+        server.stop()
+    assert grown < 200, (warm, grown)
