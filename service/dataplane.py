@@ -191,22 +191,9 @@ class DataPlane:
         asyncio.get_running_loop().call_later(after_s, self._stopped.set)
 
     async def _unless_stopped(self, work: Awaitable[T]) -> T:
-        task = asyncio.ensure_future(work)
-        stopped = asyncio.ensure_future(self._stopped.wait())
-        try:
-            await asyncio.wait({task, stopped}, return_when=asyncio.FIRST_COMPLETED)
-        except asyncio.CancelledError:  # the caller went away: so does its work
-            task.cancel()
-            raise
-        finally:
-            stopped.cancel()
-        if not task.done():
-            task.cancel()
-            with contextlib.suppress(asyncio.CancelledError, Exception):
-                await task
-            raise Unavailable("the server is shutting down; retry (another replica, or this "
-                              "one once it is back)", self.config.retry_after_s)
-        return task.result()
+        return await unless(work, self._stopped.wait(), lambda: Unavailable(
+            "the server is shutting down; retry (another replica, or this one once it is "
+            "back)", self.config.retry_after_s))
 
     # -- inference ----------------------------------------------------------------------------
     async def infer(self, protocol: str, decode: Callable[[wire.Regions], wire.Query], size: int,
@@ -277,3 +264,24 @@ def _check_local(local: bool) -> None:
     if not local:
         raise Forbidden("system shared memory is for clients on the server's host; use it "
                         "over loopback")
+
+
+async def unless(work: Awaitable[T], stop: Awaitable[Any],
+                 refusal: Callable[[], BaseException]) -> T:
+    """`work`'s result, unless `stop` completes first: then `work` is cancelled (a queued job
+    is dropped) and `refusal()` raised. Cancelling the caller cancels `work` too."""
+    task = asyncio.ensure_future(work)
+    other = asyncio.ensure_future(stop)
+    try:
+        await asyncio.wait({task, other}, return_when=asyncio.FIRST_COMPLETED)
+    except asyncio.CancelledError:
+        task.cancel()
+        raise
+    finally:
+        other.cancel()
+    if not task.done():
+        task.cancel()
+        with contextlib.suppress(asyncio.CancelledError, Exception):
+            await task
+        raise refusal()
+    return task.result()

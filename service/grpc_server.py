@@ -107,7 +107,7 @@ def _loopback(peer: str) -> bool:
         return False
 
 
-_METHODS = {
+METHODS = {
     "ServerLive": (pb.ServerLiveRequest, pb.ServerLiveResponse),
     "ServerReady": (pb.ServerReadyRequest, pb.ServerReadyResponse),
     "ServerMetadata": (pb.ServerMetadataRequest, pb.ServerMetadataResponse),
@@ -211,7 +211,7 @@ async def start_grpc(dataplane: DataPlane) -> tuple[grpc.aio.Server, int]:
     servicer = Servicer(dataplane)
     handlers = {name: grpc.unary_unary_rpc_method_handler(
         _wrap(servicer, name), request_deserializer=_parser(req, dataplane.bodies),
-        response_serializer=resp.SerializeToString) for name, (req, resp) in _METHODS.items()}
+        response_serializer=resp.SerializeToString) for name, (req, resp) in METHODS.items()}
     server.add_generic_rpc_handlers((grpc.method_handlers_generic_handler(SERVICE, handlers),))
     port = server.add_insecure_port(f"{config.host}:{config.grpc_port}")
     await server.start()

@@ -22,7 +22,7 @@ from starlette.requests import ClientDisconnect
 from mlvq.service import json_process, openapi, wire
 from mlvq.service.config import ServiceConfig
 from mlvq.service.core import Core
-from mlvq.service.dataplane import DataPlane
+from mlvq.service.dataplane import DataPlane, unless
 from mlvq.service.errors import (BadRequest, ServiceError, TooLarge, Unauthorized, Unavailable,
                                  UnsupportedMedia)
 from mlvq.service.http_limits import ThrottledLog
@@ -133,18 +133,7 @@ async def _until_disconnect(request: Request) -> None:
 
 async def guarded(request: Request, work: Awaitable[Any]) -> Any:
     """Run `work`, cancelling it (so its queued job is dropped) if the client goes away."""
-    task = asyncio.ensure_future(work)
-    watcher = asyncio.ensure_future(_until_disconnect(request))
-    try:
-        await asyncio.wait({task, watcher}, return_when=asyncio.FIRST_COMPLETED)
-    finally:
-        watcher.cancel()
-    if not task.done():
-        task.cancel()
-        with contextlib.suppress(asyncio.CancelledError, Exception):
-            await task
-        raise ClientGone()
-    return task.result()
+    return await unless(work, _until_disconnect(request), ClientGone)
 
 
 class ClientGone(Exception):

@@ -6,6 +6,7 @@ from __future__ import annotations
 import os
 import socket
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -64,3 +65,12 @@ def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
+
+
+def grpc_method(channel: Any, name: str) -> Any:
+    """The callable of `inference.GRPCInferenceService/<name>` on a grpc channel, with its
+    messages (grpc_server's table)."""
+    from mlvq.service.grpc_server import METHODS, SERVICE
+    request, response = METHODS[name]
+    return channel.unary_unary(f"/{SERVICE}/{name}", request_serializer=request.SerializeToString,
+                               response_deserializer=response.FromString)

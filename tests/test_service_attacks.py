@@ -34,7 +34,7 @@ from mlvq.service import open_inference_pb2 as pb
 from mlvq.service.config import ServiceConfig
 from mlvq.service.server import ServerThread
 from mlvq.materialset import MaterialSet, default_material_path
-from mlvq.service.testing import Reference, free_port, write_material_set
+from mlvq.service.testing import Reference, free_port, grpc_method, write_material_set
 from mlvq.testing import random_coords, random_material_set
 
 PARTIAL_HEAD = b"GET /v2/health/ready HTTP/1.1\r\nHost: x\r\nX-Slow: "
@@ -418,12 +418,9 @@ def test_repository_writes_refused_without_a_token(open_server):
     assert r.status_code == 403
     assert {m["name"] for m in http.get("/materials").json()["materials"]} == {"first", "second"}
     with grpc.insecure_channel(server.grpc_target) as channel:
-        unload = channel.unary_unary(
-            "/inference.GRPCInferenceService/RepositoryModelUnload",
-            request_serializer=pb.RepositoryModelUnloadRequest.SerializeToString,
-            response_deserializer=pb.RepositoryModelUnloadResponse.FromString)
         with pytest.raises(grpc.RpcError) as err:
-            unload(pb.RepositoryModelUnloadRequest(model_name="set_a"), timeout=10)
+            grpc_method(channel, "RepositoryModelUnload")(
+                pb.RepositoryModelUnloadRequest(model_name="set_a"), timeout=10)
     assert err.value.code() == grpc.StatusCode.PERMISSION_DENIED
 
 

@@ -27,7 +27,7 @@ from mlvq.service import open_inference_pb2 as pb
 from mlvq.service.config import ServiceConfig
 from mlvq.service.server import ServerThread
 from mlvq.service.shared_memory import MAX_REGIONS
-from mlvq.service.testing import free_port, write_material_set
+from mlvq.service.testing import free_port, grpc_method, write_material_set
 from mlvq.testing import random_coords
 
 ROWS = 20_000  # 480 000 bytes of angles rows
@@ -52,12 +52,6 @@ def served(material):
     with ServerThread(config(materials=[str(material)], grpc_port=0)) as server, \
             httpx.Client(base_url=server.url, timeout=60) as http:
         yield server, http
-
-
-def infer_method(channel: grpc.Channel):
-    return channel.unary_unary("/inference.GRPCInferenceService/ModelInfer",
-                               request_serializer=pb.ModelInferRequest.SerializeToString,
-                               response_deserializer=pb.ModelInferResponse.FromString)
 
 
 def infer_request(x: np.ndarray) -> pb.ModelInferRequest:
@@ -113,11 +107,9 @@ def test_grpc_compressed_message_refused_before_it_is_inflated(material):
         with grpc.insecure_channel(f"127.0.0.1:{grpc_port}", options=[
                 ("grpc.max_send_message_length", -1)]) as channel:
             with pytest.raises(grpc.RpcError) as err:
-                infer_method(channel)(request, timeout=60, compression=grpc.Compression.Gzip)
-            ready = channel.unary_unary(
-                "/inference.GRPCInferenceService/ServerReady",
-                request_serializer=pb.ServerReadyRequest.SerializeToString,
-                response_deserializer=pb.ServerReadyResponse.FromString)
+                grpc_method(channel, "ModelInfer")(request, timeout=60,
+                                                   compression=grpc.Compression.Gzip)
+            ready = grpc_method(channel, "ServerReady")
             assert ready(pb.ServerReadyRequest(), timeout=10).ready
         grown = peak_rss_mib(server.proc.pid) - before
     finally:
@@ -139,11 +131,11 @@ def test_grpc_messages_share_the_http_bodies_budget(material):
             grpc.insecure_channel(server.grpc_target) as channel:
         slow = hold_body(server, x)
         with pytest.raises(grpc.RpcError) as err:
-            infer_method(channel)(infer_request(x), timeout=30)
+            grpc_method(channel, "ModelInfer")(infer_request(x), timeout=30)
         slow.sendall(x.tobytes()[-1000:])
         assert answer_of(slow).startswith(b"HTTP/1.1 200")
         slow.close()
-        answer = infer_method(channel)(infer_request(x), timeout=30)
+        answer = grpc_method(channel, "ModelInfer")(infer_request(x), timeout=30)
         assert server.app.state.dataplane.bodies.held == 0
     assert err.value.code() == grpc.StatusCode.UNAVAILABLE, err.value.details()
     assert "--max-inflight-bytes" in err.value.details()
@@ -330,12 +322,9 @@ def test_reloading_a_served_set_needs_the_write_permission(served):
     r = http.post("/v2/repository/models/set_a/load")
     assert r.status_code == 403 and "--allow-repository-writes" in r.json()["error"], r.text
     with grpc.insecure_channel(server.grpc_target) as channel:
-        load = channel.unary_unary(
-            "/inference.GRPCInferenceService/RepositoryModelLoad",
-            request_serializer=pb.RepositoryModelLoadRequest.SerializeToString,
-            response_deserializer=pb.RepositoryModelLoadResponse.FromString)
         with pytest.raises(grpc.RpcError) as err:
-            load(pb.RepositoryModelLoadRequest(model_name="set_a"), timeout=10)
+            grpc_method(channel, "RepositoryModelLoad")(
+                pb.RepositoryModelLoadRequest(model_name="set_a"), timeout=10)
     assert err.value.code() == grpc.StatusCode.PERMISSION_DENIED
 
 
@@ -448,7 +437,7 @@ def test_memory_of_cancelled_calls_comes_back(material):
 
     def calls(n: int) -> None:
         with grpc.insecure_channel(f"127.0.0.1:{grpc_port}") as channel:
-            infer = infer_method(channel)
+            infer = grpc_method(channel, "ModelInfer")
             for _ in range(n):
                 with pytest.raises(grpc.RpcError):
                     infer(request, timeout=0.02)
