@@ -77,7 +77,8 @@ def kernel_rate(path: Path, material: str, backend: str, device: str | None,
 class Server:
     """`mlvq serve` in its own process on a free loopback port."""
 
-    def __init__(self, material: Path, backend: str, device: str | None, extra: list[str]):
+    def __init__(self, material: Path, backend: str, device: str | None, extra: list[str],
+                 env: dict[str, str] | None = None):
         import socket
         with socket.socket() as s:
             s.bind(("127.0.0.1", 0))
@@ -86,7 +87,8 @@ class Server:
                str(self.port), "--grpc-port", "-1", "--backend", backend, *extra]
         if device is not None:
             cmd += ["--device", device]
-        self.proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+        self.proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                                     env=env)
         deadline = time.monotonic() + 120
         while True:
             if self.proc.poll() is not None:

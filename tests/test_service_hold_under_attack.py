@@ -119,6 +119,25 @@ def test_grpc_compressed_message_refused_before_it_is_inflated(material):
     assert grown < 32, grown
 
 
+def test_refused_compressed_calls_into_an_unread_stderr_do_not_hang_grpc(material):
+    """gRPC core logs each refused compressed message to stderr itself, unthrottled: 760 of
+    them filled a stderr pipe nobody read, and the next calls hung. Its log is off by default
+    now: 1 500 refusals, each answered, into an unread pipe (`Server` never reads it)."""
+    grpc_port = free_port()
+    env = {k: v for k, v in os.environ.items() if k != "GRPC_VERBOSITY"}  # the server's default
+    server = Server(material, "numpy", None, ["--grpc-port", str(grpc_port)], env=env)
+    try:
+        with grpc.insecure_channel(f"127.0.0.1:{grpc_port}") as channel:
+            infer = grpc_method(channel, "ModelInfer")
+            for _ in range(1500):
+                with pytest.raises(grpc.RpcError) as err:
+                    infer(pb.ModelInferRequest(model_name="first"), timeout=5,
+                          compression=grpc.Compression.Gzip)
+                assert err.value.code() == grpc.StatusCode.UNIMPLEMENTED, err.value.details()
+    finally:
+        server.stop()
+
+
 # -- 2. one budget for every way in ------------------------------------------------------------
 
 def test_grpc_messages_share_the_http_bodies_budget(material):
