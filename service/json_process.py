@@ -87,7 +87,7 @@ class RegionsNeeded(Exception):
 class _NoRegions:
     """wire.Regions for this process: naming a region sends the request back."""
 
-    def read(self, name: str, offset: Any, byte_size: Any, what: str) -> bytearray:
+    def read(self, name: str, offset: Any, byte_size: Any, what: str) -> memoryview:
         raise RegionsNeeded()
 
     def check(self, name: str, offset: Any, byte_size: Any, what: str) -> None:
