@@ -474,3 +474,35 @@ def test_memory_of_cancelled_calls_comes_back(material):
     finally:
         server.stop()
     assert grown < 200, (warm, grown)
+
+
+def test_grpc_calls_cut_by_sigterm_end_unavailable_not_cancelled():
+    """The gRPC side of the same: calls queued at SIGTERM were cut when the gRPC server's
+    grace ran out (as reported: CANCELLED; here "Cancelling all calls"), with no pause for a
+    retry. Now the server answers them UNAVAILABLE with gRPC's retry pushback."""
+    from mlvq.materialset import default_material_path
+    grpc_port = free_port()
+    server = Server(default_material_path(), "numpy", None, ["--grpc-port", str(grpc_port)])
+    x = random_coords(100_000, seed=1)
+    request = pb.ModelInferRequest(model_name="default", inputs=[
+        pb.ModelInferRequest.InferInputTensor(name="COORDS", datatype="FP32",
+                                              shape=list(x.shape))],
+        raw_input_contents=[x.tobytes()])
+    codes = []
+    with grpc.insecure_channel(f"127.0.0.1:{grpc_port}",
+                               options=[("grpc.max_receive_message_length", -1)]) as channel:
+        infer = grpc_method(channel, "ModelInfer")
+        calls = [infer.future(request, timeout=60) for _ in range(40)]
+        time.sleep(1.5)  # all sent, most queued behind the first
+        server.proc.send_signal(signal.SIGTERM)
+        for call in calls:
+            try:
+                call.result()
+                codes.append("OK")
+            except grpc.RpcError as exc:
+                codes.append(exc.code().name)
+                if exc.code() == grpc.StatusCode.UNAVAILABLE:
+                    assert "shutting down" in exc.details(), exc.details()
+                    assert "grpc-retry-pushback-ms" in dict(exc.trailing_metadata())
+    server.proc.wait(30)
+    assert set(codes) <= {"OK", "UNAVAILABLE"} and "UNAVAILABLE" in codes, codes
