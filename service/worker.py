@@ -61,7 +61,6 @@ class Job:
     loop: asyncio.AbstractEventLoop
     future: asyncio.Future
     max_error: float | None = None  # quality "auto" only
-    out: np.ndarray | None = None   # where the answer goes (a shared-memory region), if given
     queued_at: float = field(default_factory=time.perf_counter)
     cancelled: bool = False
 
@@ -224,8 +223,7 @@ class DeviceWorker:
         head = batch[0]
         coords = head.coords if len(batch) == 1 else np.concatenate([j.coords for j in batch])
         start = time.perf_counter()
-        rgb = self._evaluate_or_fail(ev, batch, coords, quality,
-                                     head.out if len(batch) == 1 else None)
+        rgb = self._evaluate_or_fail(ev, batch, coords, quality)
         if rgb is None:
             return
         done = time.perf_counter()
@@ -262,13 +260,12 @@ class DeviceWorker:
         return None
 
     def _evaluate_or_fail(self, ev: Evaluator, batch: list[Job], coords: np.ndarray,
-                          quality: str, out: np.ndarray | None) -> np.ndarray | None:
-        """float32 [N, 3] for the merged rows (in `out` when given); on failure the batch is
-        answered (one request's trouble must not fail the others: they are retried one by one)
-        and None returned."""
+                          quality: str) -> np.ndarray | None:
+        """float32 [N, 3] for the merged rows; on failure the batch is answered (one request's
+        trouble must not fail the others: they are retried one by one) and None returned."""
         head = batch[0]
         try:
-            rgb = np.asarray(ev.evaluate(head.material, coords, quality, head.layout, out=out))
+            rgb = np.asarray(ev.evaluate(head.material, coords, quality, head.layout))
             if rgb.shape != (len(coords), 3):  # scattering it would answer others wrongly
                 raise RuntimeError(f"the evaluator answered shape {list(rgb.shape)} for "
                                    f"{len(coords)} rows")
@@ -365,13 +362,10 @@ class DeviceWorker:
 
 
 def _scatter(batch: list[Job], rgb: np.ndarray, quality: str) -> None:
-    """Each job its rows (copied into its `out` unless decoded there), the preset, and whether
-    any row came back NaN (an invalid input row, for the core to name)."""
+    """Each job its rows, the preset, and whether any row came back NaN (an invalid input row,
+    for the core to name)."""
     offset = 0
     for job in batch:
         part = rgb[offset:offset + job.rows]
-        if job.out is not None and part is not job.out:
-            job.out[...] = part
-            part = job.out
         job.deliver((part, quality, bool(np.isnan(part).any())))
         offset += job.rows
