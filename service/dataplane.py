@@ -12,6 +12,7 @@ without a token) and anything else (which needs the token when one is set).
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import hmac
 import time
 from typing import Any, Awaitable, Callable, TypeVar
@@ -24,10 +25,11 @@ from mlvq.kernels.calibration import QUALITIES
 from mlvq.service import json_process, wire
 from mlvq.service.config import ServiceConfig
 from mlvq.service.core import Core
-from mlvq.service.errors import BadRequest, Forbidden, NotFound, ServiceError, Unauthorized
+from mlvq.service.errors import (BadRequest, Forbidden, NotFound, ServiceError, Unauthorized,
+                                 Unavailable)
 from mlvq.service.http_limits import BodyBudget
 from mlvq.service.metrics import Metrics
-from mlvq.service.shared_memory import SharedMemoryRegistry
+from mlvq.service.shared_memory import RequestRegions, SharedMemoryRegistry
 
 T = TypeVar("T")
 
@@ -49,6 +51,7 @@ class DataPlane:
         self._expected = f"Bearer {core.config.token}".encode() if core.config.token else None
         self.shared_memory = SharedMemoryRegistry()
         self.bodies = BodyBudget(core.config.inflight_budget, core.config.retry_after_s)
+        self._stopped = asyncio.Event()  # set by `drain`
 
     @property
     def config(self) -> ServiceConfig:
@@ -140,6 +143,8 @@ class DataPlane:
             raise BadRequest("send one .mlvq file per load request")
         if files:
             self._check_writes("load an uploaded file")
+        elif self.core.registry.find(name) is not None:  # a reload stops what clients are served
+            self._check_writes("reload a served material set")
         repo, loop = self.core.repository, asyncio.get_running_loop()
         if files:
             await loop.run_in_executor(None, repo.load_bytes, name, files[0])
@@ -158,64 +163,95 @@ class DataPlane:
                             "--token (and send the token) or --allow-repository-writes")
 
     # -- system shared memory -----------------------------------------------------------------
-    def register_shared_memory(self, name: str, key: str, offset: Any, byte_size: Any,
+    # Only a client on this host (loopback) may use the extension: a remote one could
+    # otherwise read or overwrite any object this server can open, or see and drop the
+    # regions of local clients.
+    def register_shared_memory(self, name: str, key: Any, offset: Any, byte_size: Any,
                                local: bool) -> None:
-        """Map a client's shared-memory object; only a client on this host (loopback) may:
-        a remote one could otherwise read or overwrite any object this server can open."""
-        if not local:
-            raise Forbidden("system shared memory is for clients on the server's host; "
-                            "register regions over loopback")
+        """Open a client's shared-memory object under `name`."""
+        _check_local(local)
         self.shared_memory.register(name, key, offset, byte_size)
 
-    def unregister_shared_memory(self, name: str = "") -> None:
+    def unregister_shared_memory(self, local: bool, name: str = "") -> None:
+        _check_local(local)
         self.shared_memory.unregister(name)
 
-    def shared_memory_status(self, name: str = "") -> list[dict[str, Any]]:
+    def shared_memory_status(self, local: bool, name: str = "") -> list[dict[str, Any]]:
+        _check_local(local)
         return self.shared_memory.status(name)
 
-    def _output_array(self, query: wire.Query) -> np.ndarray | None:
-        """The request's output region as float32 [N, 3], for the device to decode into."""
+    def _write_output(self, query: wire.Query, answer: wire.Answer) -> None:
+        """The answer's rows into the request's output region (written, never mapped: see
+        shared_memory.py)."""
         region = query.output_region
-        if region is None:
-            return None
-        nbytes = query.rows * 3 * wire.F32.itemsize
-        view = self.shared_memory.view(region.region, region.offset, nbytes,
-                                       f"output {wire.OUTPUT}")
-        return np.frombuffer(view, wire.F32, query.rows * 3).reshape(query.rows, 3)
+        rgb = np.ascontiguousarray(answer.rgb, wire.F32)
+        self.shared_memory.write(region.region, region.offset, memoryview(rgb).cast("B"),
+                                 f"output {wire.OUTPUT}")
+
+    # -- stopping -----------------------------------------------------------------------------
+    def drain(self, after_s: float) -> None:
+        """The server is stopping (on the event loop): inference requests still unanswered
+        after `after_s` get 503 / UNAVAILABLE with Retry-After, where the transport's graceful
+        timeout would cancel them into a bare 500 or CANCELLED."""
+        asyncio.get_running_loop().call_later(after_s, self._stopped.set)
+
+    async def _unless_stopped(self, work: Awaitable[T]) -> T:
+        return await unless(work, self._stopped.wait(), lambda: Unavailable(
+            "the server is shutting down; retry (another replica, or this one once it is "
+            "back)", self.config.retry_after_s))
 
     # -- inference ----------------------------------------------------------------------------
-    async def infer(self, protocol: str, decode: Callable[[], wire.Query], size: int,
+    async def infer(self, protocol: str, decode: Callable[[wire.Regions], wire.Query], size: int,
                     encode: Callable[[wire.Query, wire.Answer], T],
                     started: float | None = None,
                     guard: Callable[[Awaitable[Any]], Awaitable[Any]] | None = None,
                     views: bool = False,
                     json_answer: Callable[[wire.Query], bool] = _never) -> T:
+        """`_infer`, answered 503 / UNAVAILABLE if the server stops first (`drain`)."""
+        return await self._unless_stopped(self._infer(protocol, decode, size, encode, started,
+                                                      guard, views, json_answer))
+
+    async def _infer(self, protocol: str, decode: Callable[[wire.Regions], wire.Query],
+                     size: int, encode: Callable[[wire.Query, wire.Answer], T],
+                     started: float | None,
+                     guard: Callable[[Awaitable[Any]], Awaitable[Any]] | None,
+                     views: bool, json_answer: Callable[[wire.Query], bool]) -> T:
         """Decode (off the event loop above OFFLOAD_BYTES, unless `views` says the decode
         only makes views of the body), evaluate, encode (off the event loop when
-        `json_answer` says the answer is JSON, of many rows), observe. `started` is when the
-        transport began receiving the request (its body is in hand now); `guard` wraps the
-        wait for the device (REST cancels it when the client goes away)."""
+        `json_answer` says the answer is JSON, of many rows), observe. `decode` reads
+        shared-memory inputs through the regions it is given, which account them in the
+        in-flight budget until the answer is encoded. `started` is when the transport began
+        receiving the request (its body is in hand now); `guard` wraps the wait for the device
+        (REST cancels it when the client goes away)."""
         received = time.perf_counter()
         t0 = received if started is None else started
         model = ""
+        loop = asyncio.get_running_loop()
         try:
-            # `size` cannot count tensors that a request takes from shared memory
-            if not views and (size > OFFLOAD_BYTES or self.shared_memory.active):
-                query = await asyncio.get_running_loop().run_in_executor(None, decode)
-            else:
-                query = decode()
-            model = query.material or ""
-            t1 = time.perf_counter()
-            work = self.core.evaluate(query, self._output_array(query))
-            answer = await (guard(work) if guard else work)
-            model = answer.material
-            t2 = time.perf_counter()
-            # a JSON answer holds the GIL; binary ones are views
-            if answer.rgb.nbytes > json_process.ARRAY_THRESHOLD and json_answer(query):
-                encoded = await asyncio.get_running_loop().run_in_executor(
-                    None, encode, query, answer)
-            else:
-                encoded = encode(query, answer)
+            with self.bodies.account() as take:
+                regions = RequestRegions(self.shared_memory, take)
+                # `size` cannot count tensors that a request takes from shared memory
+                if not views and (size > OFFLOAD_BYTES or self.shared_memory.active):
+                    query = await loop.run_in_executor(None, decode, regions)
+                else:
+                    query = decode(regions)
+                model = query.material or ""
+                t1 = time.perf_counter()
+                work = self.core.evaluate(query)
+                answer = await (guard(work) if guard else work)
+                model = answer.material
+                t2 = time.perf_counter()
+                big = answer.rgb.nbytes > json_process.ARRAY_THRESHOLD
+                if query.output_region is not None:
+                    if big:
+                        await loop.run_in_executor(None, self._write_output, query, answer)
+                    else:
+                        self._write_output(query, answer)
+                # a JSON answer holds the GIL; binary ones are views
+                if big and json_answer(query):
+                    encoded = await loop.run_in_executor(None, encode, query, answer)
+                else:
+                    encoded = encode(query, answer)
             t3 = time.perf_counter()
         except BaseException:
             label = self._label(model)
@@ -240,3 +276,30 @@ class DataPlane:
         m.transfer_seconds.labels("encode", model, "1").observe(t3 - t2)
         m.request_seconds.labels(protocol, model, "1").observe(t3 - t0)
         self.core.stats(model).finished(True, t3 - t0, t1 - t0, t3 - t2)
+
+
+def _check_local(local: bool) -> None:
+    if not local:
+        raise Forbidden("system shared memory is for clients on the server's host; use it "
+                        "over loopback")
+
+
+async def unless(work: Awaitable[T], stop: Awaitable[Any],
+                 refusal: Callable[[], BaseException]) -> T:
+    """`work`'s result, unless `stop` completes first: then `work` is cancelled (a queued job
+    is dropped) and `refusal()` raised. Cancelling the caller cancels `work` too."""
+    task = asyncio.ensure_future(work)
+    other = asyncio.ensure_future(stop)
+    try:
+        await asyncio.wait({task, other}, return_when=asyncio.FIRST_COMPLETED)
+    except asyncio.CancelledError:
+        task.cancel()
+        raise
+    finally:
+        other.cancel()
+    if not task.done():
+        task.cancel()
+        with contextlib.suppress(asyncio.CancelledError, Exception):
+            await task
+        raise refusal()
+    return task.result()

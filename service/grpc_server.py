@@ -15,12 +15,14 @@ from mlvq.errors import MLVQError
 from mlvq.service import open_inference_pb2 as pb
 from mlvq.service import wire
 from mlvq.service.dataplane import DataPlane
-from mlvq.service.errors import BadRequest, ServiceError
+from mlvq.service.errors import BadRequest, ServiceError, Unavailable
+from mlvq.service.http_limits import BodyBudget
 
 logger = logging.getLogger(__name__)
 
 SERVICE = "inference.GRPCInferenceService"
 PROBE_METHODS = {"ServerLive": "live", "ServerReady": "ready"}  # dataplane operations
+IDENTITY_ONLY = 1 << grpc.Compression.NoCompression.value  # the enabled-algorithms bitset
 
 
 class Servicer:
@@ -49,10 +51,11 @@ class Servicer:
             outputs=[tensor(**t) for t in meta["outputs"]])
 
     async def ModelInfer(self, request: wire.SplitInfer, context: Any) -> Any:
-        message, regions = request.message, self.dataplane.shared_memory
+        message = request.message
         model = self.dataplane.model(message.model_name, message.model_version)
         return await self.dataplane.infer(
-            "grpc", lambda: wire.query_from_grpc(model, message, regions, request.raw_inputs),
+            "grpc", lambda regions: wire.query_from_grpc(model, message, regions,
+                                                         request.raw_inputs),
             request.nbytes, wire.grpc_answer_bytes)
 
     async def ModelStatistics(self, request: Any, context: Any) -> Any:
@@ -82,7 +85,8 @@ class Servicer:
     async def SystemSharedMemoryStatus(self, request: Any, context: Any) -> Any:
         status = pb.SystemSharedMemoryStatusResponse.RegionStatus
         return pb.SystemSharedMemoryStatusResponse(regions={
-            r["name"]: status(**r) for r in self.dataplane.shared_memory_status(request.name)})
+            r["name"]: status(**r)
+            for r in self.dataplane.shared_memory_status(_loopback(context.peer()), request.name)})
 
     async def SystemSharedMemoryRegister(self, request: Any, context: Any) -> Any:
         self.dataplane.register_shared_memory(request.name, request.key, request.offset,
@@ -90,7 +94,7 @@ class Servicer:
         return pb.SystemSharedMemoryRegisterResponse()
 
     async def SystemSharedMemoryUnregister(self, request: Any, context: Any) -> Any:
-        self.dataplane.unregister_shared_memory(request.name)
+        self.dataplane.unregister_shared_memory(_loopback(context.peer()), request.name)
         return pb.SystemSharedMemoryUnregisterResponse()
 
 
@@ -106,7 +110,7 @@ def _loopback(peer: str) -> bool:
         return False
 
 
-_METHODS = {
+METHODS = {
     "ServerLive": (pb.ServerLiveRequest, pb.ServerLiveResponse),
     "ServerReady": (pb.ServerReadyRequest, pb.ServerReadyResponse),
     "ServerMetadata": (pb.ServerMetadataRequest, pb.ServerMetadataResponse),
@@ -134,12 +138,19 @@ class Undecodable:
         self.message_type, self.error = message_type, error
 
 
-def _parser(message: Any) -> Callable[[bytes], Any]:
+class OverBudget:
+    """What the deserializer gives for a message that the in-flight budget cannot hold now:
+    refused (UNAVAILABLE) before it is parsed into a second copy."""
+
+
+def _parser(message: Any, budget: BodyBudget) -> Callable[[bytes], Any]:
     # ModelInfer's tensors stay in the received bytes (wire.split_infer_request)
     parse_bytes = wire.split_infer_request if message is pb.ModelInferRequest \
         else message.FromString
 
     def parse(data: bytes) -> Any:
+        if not budget.fits(len(data)):
+            return OverBudget()
         try:
             return parse_bytes(data)
         except Exception as exc:  # DecodeError, or a nesting limit
@@ -154,7 +165,7 @@ def _serialized(message: Any) -> bytes:
 
 def _model_of(request: Any) -> str:
     """The model a request message names, for the failure metric."""
-    if isinstance(request, Undecodable):
+    if isinstance(request, (Undecodable, OverBudget)):
         return ""
     if isinstance(request, wire.SplitInfer):
         request = request.message
@@ -175,13 +186,20 @@ def _wrap(servicer: Servicer, name: str) -> Callable[[Any, Any], Awaitable[Any]]
         try:
             dataplane.authorize(operation,
                                 dict(context.invocation_metadata()).get("authorization"))
+            if isinstance(request, OverBudget):
+                raise dataplane.bodies.refusal()
             if isinstance(request, Undecodable):
                 raise BadRequest(f"the {name} request is not a valid {request.message_type} "
                                  f"protobuf message: {request.error}")
-            return await method(request, context)
+            with dataplane.bodies.account() as take:  # the message's bytes, as inflated
+                take(request.ByteSize())
+                return await method(request, context)
         except ServiceError as exc:
             dataplane.failed("grpc", exc, _model_of(request))
-            await context.abort(exc.grpc_code, exc.message)
+            # gRPC's own retry rule reads the pause from this trailer
+            pushback = (("grpc-retry-pushback-ms", str(round(exc.retry_after * 1000))),) \
+                if isinstance(exc, Unavailable) else ()
+            await context.abort(exc.grpc_code, exc.message, pushback)
         except (asyncio.CancelledError, grpc.aio.AbortError):
             raise
         except Exception as exc:
@@ -198,16 +216,19 @@ async def start_grpc(dataplane: DataPlane) -> tuple[grpc.aio.Server, int]:
     # the HTTP port's limits, for gRPC's own connections: a connection that has not finished
     # its HTTP/2 handshake in header_timeout_s is closed, and at most max_connections are open
     # gRPC core sets SO_REUSEPORT by default: a second server on a taken port then listened
-    # beside the first, and the kernel split the calls between two material sets at random
+    # beside the first, and the kernel split the calls between two material sets at random.
+    # Compressed messages are refused (UNIMPLEMENTED) before they are inflated: 0.5 MB of
+    # gzip inflates to 480 MB, several times over in grpc's buffers and Python's copies.
     server = grpc.aio.server(options=[
         ("grpc.max_receive_message_length", limit), ("grpc.max_send_message_length", limit),
         ("grpc.server_handshake_timeout_ms", int(config.header_timeout_s * 1000)),
         ("grpc.max_allowed_incoming_connections", config.max_connections),
-        ("grpc.so_reuseport", 0)])
+        ("grpc.so_reuseport", 0),
+        ("grpc.compression_enabled_algorithms_bitset", IDENTITY_ONLY)])
     servicer = Servicer(dataplane)
     handlers = {name: grpc.unary_unary_rpc_method_handler(
-        _wrap(servicer, name), request_deserializer=_parser(req),
-        response_serializer=_serialized) for name, (req, _) in _METHODS.items()}
+        _wrap(servicer, name), request_deserializer=_parser(req, dataplane.bodies),
+        response_serializer=_serialized) for name, (req, _) in METHODS.items()}
     server.add_generic_rpc_handlers((grpc.method_handlers_generic_handler(SERVICE, handlers),))
     try:
         port = server.add_insecure_port(f"{config.host}:{config.grpc_port}")

@@ -32,7 +32,8 @@ from mlvq.service.rest import create_app
 
 logger = logging.getLogger(__name__)
 
-_M_MMAP_THRESHOLD = -3  # mallopt's parameter number (malloc.h)
+_M_MMAP_THRESHOLD, _M_ARENA_MAX = -3, -8  # mallopt's parameter numbers (malloc.h)
+_ARENAS = 2  # glibc's default is 8 per core
 _LOG_QUEUE = 10_000  # records waiting to be written, at most
 
 
@@ -82,12 +83,15 @@ def release_freed_memory() -> None:
     """Make glibc serve every allocation of 1 MiB or more (arrays, bodies) from its own mapping,
     returned to the system when freed. Its default threshold rises to 32 MiB after the first
     large free, after which freed arrays stay in the process: an unloaded material set's memory
-    never came back."""
+    never came back. And keep glibc to _ARENAS heaps: gRPC's, the executor's and the device's
+    threads each took an arena of their own, where freed messages below the threshold stayed
+    (6 000 cancelled 480 KB calls: 125 -> 686 MiB held, with two arenas 287 MiB)."""
     try:
         libc = ctypes.CDLL("libc.so.6")
     except OSError:  # not glibc
         return
     libc.mallopt(_M_MMAP_THRESHOLD, 1 << 20)
+    libc.mallopt(_M_ARENA_MAX, _ARENAS)
 
 
 def connection_limits(config: ServiceConfig) -> tuple[ServiceConfig, HttpLimits]:
@@ -132,10 +136,23 @@ def check_grpc_port(config: ServiceConfig) -> None:
         listen(config.host, config.grpc_port, 1, "--grpc-port").close()
 
 
+GRACEFUL_SHUTDOWN_S = 5.0  # uvicorn waits this long for answers, then cancels (a bare 500)
+_DRAIN_MARGIN_S = 1.0  # ... so the dataplane answers what is left 503 this much earlier
+
+
 def _uvicorn_config(app: Any, limits: HttpLimits) -> uvicorn.Config:
     return uvicorn.Config(app, log_config=None, access_log=False, lifespan="on",
-                          timeout_graceful_shutdown=5, http=protocol_class(limits),
-                          backlog=limits.backlog)
+                          timeout_graceful_shutdown=GRACEFUL_SHUTDOWN_S,
+                          http=protocol_class(limits), backlog=limits.backlog)
+
+
+class DrainingServer(uvicorn.Server):
+    """uvicorn's server, telling the dataplane when shutdown begins (SIGTERM or should_exit),
+    so that requests its graceful timeout would cancel get a 503 with Retry-After instead."""
+
+    async def shutdown(self, sockets: Any = None) -> None:
+        self.config.app.state.dataplane.drain(GRACEFUL_SHUTDOWN_S - _DRAIN_MARGIN_S)
+        await super().shutdown(sockets)
 
 
 def serve(config: ServiceConfig) -> None:
@@ -156,7 +173,7 @@ def serve(config: ServiceConfig) -> None:
     except BaseException:
         sock.close()
         raise
-    server = uvicorn.Server(_uvicorn_config(app, limits))
+    server = DrainingServer(_uvicorn_config(app, limits))
     listener = log_off_the_event_loop()
     try:
         server.run(sockets=[sock])
@@ -194,7 +211,7 @@ class ServerThread:
         self.app = create_app(self.config)
         uconfig = _uvicorn_config(self.app, limits)
         self.guard = uconfig.http.guard  # what the connection limits closed, for tests
-        self.server = uvicorn.Server(uconfig)
+        self.server = DrainingServer(uconfig)
         self.thread = threading.Thread(target=self.server.run, kwargs={"sockets": [self.socket]},
                                        name="mlvq-uvicorn", daemon=True)
 

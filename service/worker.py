@@ -58,7 +58,6 @@ class Job:
     loop: asyncio.AbstractEventLoop
     future: asyncio.Future
     max_error: float | None = None  # quality "auto" only
-    out: np.ndarray | None = None   # where the answer goes (a shared-memory region), if given
     queued_at: float = field(default_factory=time.perf_counter)
     cancelled: bool = False
     done_rows: int = 0              # rows decoded by earlier slices
@@ -386,21 +385,21 @@ class DeviceWorker:
 
 
 def _answer(job: Job) -> np.ndarray:
-    """The request's float32 [rows, 3] answer: its `out`, or allocated on its first slice."""
+    """The request's float32 [rows, 3] answer, allocated on its first slice."""
     if job.answer is None:
-        job.answer = job.out if job.out is not None else np.empty((job.rows, 3), np.float32)
+        job.answer = np.empty((job.rows, 3), np.float32)
     return job.answer
 
 
 def _scatter(batch: list[Part], rgb: np.ndarray, quality: str) -> set[Job]:
-    """Each part its rows (a view of `rgb` for a whole request with no `out`, else copied into
-    its answer unless decoded there), whether any came back NaN (an invalid input row, for the
+    """Each part its rows (a view of `rgb` for a whole request, else copied into its answer
+    unless decoded there), whether any came back NaN (an invalid input row, for the
     core to name); the requests whose last rows these were are answered and returned."""
     offset, finished = 0, set()
     for part in batch:
         job, rows = part.job, rgb[offset:offset + part.rows]
         offset += part.rows
-        if job.answer is None and job.out is None and part.rows == job.rows:
+        if job.answer is None and part.rows == job.rows:
             job.answer = rows
         else:
             target = _answer(job)[part.start:part.stop]
