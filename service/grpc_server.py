@@ -163,6 +163,11 @@ def _serialized(message: Any) -> bytes:
     return message if isinstance(message, bytes) else message.SerializeToString()
 
 
+def _received_bytes(request: Any) -> int:
+    """A parsed request message's size as received (a split ModelInfer keeps it)."""
+    return request.nbytes if isinstance(request, wire.SplitInfer) else request.ByteSize()
+
+
 def _model_of(request: Any) -> str:
     """The model a request message names, for the failure metric."""
     if isinstance(request, (Undecodable, OverBudget)):
@@ -192,7 +197,7 @@ def _wrap(servicer: Servicer, name: str) -> Callable[[Any, Any], Awaitable[Any]]
                 raise BadRequest(f"the {name} request is not a valid {request.message_type} "
                                  f"protobuf message: {request.error}")
             with dataplane.bodies.account() as take:  # the message's bytes, as inflated
-                take(request.ByteSize())
+                take(_received_bytes(request))
                 return await method(request, context)
         except ServiceError as exc:
             dataplane.failed("grpc", exc, _model_of(request))

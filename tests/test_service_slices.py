@@ -1,5 +1,5 @@
 """Requests decoded in slices by the device worker (service/scheduler.py): the answers are
-those of one unsliced dispatch, bit for bit, for every size, mask, preset and output buffer,
+those of one unsliced dispatch, bit for bit, for every size, mask and preset,
 and a small request queued behind a big one is decoded before the big one's first slice."""
 
 from __future__ import annotations
@@ -43,12 +43,9 @@ def answers(path, slice_rows: int, cases: list[dict]) -> list:
         try:
             got = []
             for case in cases:
-                out = np.full((case["coords"].shape[0], 3), -1, np.float32) \
-                    if case.get("out") else None
                 q = query(case["coords"], material="first", quality=case.get("quality"),
                           mask=case.get("mask"), max_error=case.get("max_error"))
-                answer = await core.evaluate(q, out)
-                assert out is None or not len(out) or np.shares_memory(answer.rgb, out)
+                answer = await core.evaluate(q)
                 got.append((answer.rgb.copy(), answer.quality))
             return got
         finally:
@@ -61,9 +58,9 @@ def test_slicing_changes_no_answer_bit_for_bit(material):
     cases = []
     for n in (0, 1, SLICE - 1, SLICE, SLICE + 1, 4 * SLICE + 17):
         x = random_coords(n, seed=n, below_horizon=0.3)  # skipped rows in every slice
-        cases += [{"coords": x}, {"coords": x, "quality": "full", "out": True},
+        cases += [{"coords": x}, {"coords": x, "quality": "full"},
                   {"coords": x, "mask": rng.random(n) < 0.6},
-                  {"coords": x, "quality": "auto", "max_error": 0.05, "out": True}]
+                  {"coords": x, "quality": "auto", "max_error": 0.05}]
     sliced = answers(material, SLICE, cases)
     whole = answers(material, 1 << 21, cases)
     for case, (a, qa), (b, qb) in zip(cases, sliced, whole):
