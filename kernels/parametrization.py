@@ -270,6 +270,13 @@ def mirror_azimuths(coords: np.ndarray, layout: str) -> np.ndarray:
     return out
 
 
+def decode_frame(coords: np.ndarray, layout: str, azimuth_sign: int) -> np.ndarray:
+    """The rows as a set's decode reads them: both azimuths negated where its azimuth_sign is
+    -1 (section 4). The map is its own inverse and keeps solid angle, so a sampler that draws in
+    this frame maps its directions back with it and keeps its pdf."""
+    return mirror_azimuths(coords, layout) if azimuth_sign < 0 else coords
+
+
 def beta_samples(n_beta: int, spacing: str) -> np.ndarray:
     """beta (radians, float64) of the n_beta samples of the axis."""
     s = BETA_SPACINGS[spacing]

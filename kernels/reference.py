@@ -161,9 +161,7 @@ class ReferenceEvaluator:
 
     def _decode(self, s: MaterialSet, mat, coords, preset, layout) -> np.ndarray:
         g, dt = s.grid, self.dtype
-        if s.azimuth_sign < 0:
-            coords = pm.mirror_azimuths(coords, layout)
-        q = pm.onion_from_coords(coords, layout, dt)
+        q = pm.onion_from_coords(pm.decode_frame(coords, layout, s.azimuth_sign), layout, dt)
         rgb = np.zeros((coords.shape[0], 3), dt)
         rgb[~q.valid] = np.nan
         rows = np.flatnonzero(q.visible)  # below the horizon: 0, and no codebook is read

@@ -206,7 +206,8 @@ class Sampler:
         """[N] pdf per solid angle of light directions in rows of the evaluate layouts: 0 below
         either horizon, NaN for invalid rows."""
         check_preset(preset)
-        q = pm.onion_from_coords(coords, layout, np.float64)
+        q = pm.onion_from_coords(pm.decode_frame(coords, layout, s.azimuth_sign), layout,
+                                 np.float64)
         out = np.where(q.valid, 0.0, np.nan)
         rows = np.flatnonzero(q.visible)
         if rows.size:
@@ -231,7 +232,9 @@ class Sampler:
         view = rows[:, :-2]
         # the view and texel in evaluate terms, with the light at the pole as a placeholder
         light = np.zeros((n, 2)) if layout == pm.ANGLES else np.tile([0.0, 0.0, 1.0], (n, 1))
-        probe = np.concatenate([view[:, :2], light, view[:, 2:]], axis=1)
+        # drawn in the decode's frame (azimuths negated for azimuth_sign -1) and mapped back
+        probe = pm.decode_frame(np.concatenate([view[:, :2], light, view[:, 2:]], axis=1),
+                                layout, s.azimuth_sign)
         q = pm.onion_from_coords(probe, layout, np.float64)
         valid = q.visible & np.isfinite(xi).all(1) & (xi >= 0).all(1) & (xi < 1).all(1)
         alpha = np.zeros(n)
@@ -254,7 +257,9 @@ class Sampler:
         else:
             e = np.stack([np.cos(q.phi_v), np.sin(q.phi_v)], 1)
             light = np.stack([a * e[:, 0] - b * e[:, 1], a * e[:, 1] + b * e[:, 0], c], 1)
-        coords = np.concatenate([view[:, :2], light, view[:, 2:]], axis=1)
+        first_view = 4 if layout == pm.ANGLES else 5
+        coords = pm.decode_frame(np.concatenate([probe[:, :2], light, probe[:, first_view:]],
+                                                axis=1), layout, s.azimuth_sign)
         coords[~valid] = np.nan
         return coords, pdf
 

@@ -15,6 +15,7 @@ import pytest
 mi = pytest.importorskip("mitsuba")
 mm = pytest.importorskip("mlvq.clients.mitsuba")
 from mitsuba.chi2 import BSDFAdapter, ChiSquareTest, SphericalDomain  # noqa: E402
+from test_btfbase import REAL, real_folders, write_folder  # noqa: E402,F401 (a fixture)
 
 from mlvq.cli import main  # noqa: E402
 from mlvq.kernels import make_evaluator  # noqa: E402
@@ -212,6 +213,24 @@ def test_chi2_on_random_trees(files, spacing, quality):
 def test_chi2_on_encoder_output(quality, material):
     mm.use_variant(VECTORIZED)
     chi2_passes(default_material_path(), np.array([-0.2, 0.6, 0.5]), quality, material=material)
+
+
+@needs_llvm
+@pytest.mark.parametrize("quality", ["standard", "half"])
+def test_chi2_on_a_written_btfbase_folder(tmp_path_factory, quality):
+    """sine_nodes spacing, Hermite luminance along beta, sRGB output and azimuth_sign -1."""
+    mm.use_variant(VECTORIZED)
+    folder = write_folder(tmp_path_factory.mktemp("btfbase") / "coded", code_btf=True,
+                          n_beta=9)
+    chi2_passes(folder, np.array([0.3, -0.5, 0.6]), quality, material="mat")
+
+
+@needs_llvm
+@pytest.mark.parametrize("quality", ["standard", "half"])
+@pytest.mark.parametrize("name", REAL)
+def test_chi2_on_a_real_btfbase_folder(real_folders, name, quality):
+    mm.use_variant(VECTORIZED)
+    chi2_passes(real_folders / name, np.array([-0.4, 0.3, 0.7]), quality, material=name)
 
 
 @needs_llvm

@@ -5,12 +5,17 @@ interpolation (a Lambertian tree gives nearly constant weights, a glossy lobe a 
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
+from test_btfbase import write_folder
+
 from mlvq.kernels import make_evaluator
-from mlvq.kernels.sampling import SAMPLE_WIDTH
-from mlvq.materialset import Grid
+from mlvq.kernels import parametrization as pm
+from mlvq.kernels.sampling import SAMPLE_COLUMNS, SAMPLE_WIDTH
+from mlvq.materialset import Grid, MaterialSet
 from mlvq.testing import analytic_material_set, random_material_set, to_vectors
 
 SPACINGS = ("angle", "sine")
@@ -182,3 +187,64 @@ def test_auto_quality_samples_with_the_preset_it_picks():
               if np.array_equal(ev.sample("first", rows, q).direction, s.direction)
               and np.allclose(ev.evaluate("first", coords, q), s.value)]
     assert picked
+
+
+# -- BTFbase imports (mlvq/btfbase.py): sine_nodes, Hermite along beta, sRGB, azimuth_sign -1 ---
+
+@pytest.mark.parametrize("layout", ["angles", "vectors"])
+def test_negated_azimuths_are_sampled_in_the_decodes_frame(layout):
+    """A set with azimuth_sign -1 decodes the mirrored rows of the same set with +1; its pdf and
+    its directions must be those of the mirrored rows, mirrored back."""
+    plain = random_material_set(2, grid=Grid(4, 5, 9, 9, "sine_nodes"))
+    mirrored = dataclasses.replace(plain, azimuth_sign=-1)
+    ev_plain, ev_mirrored = make_evaluator(plain, "numpy"), make_evaluator(mirrored, "numpy")
+    rows = sample_rows(2000, view=(0.3, 0.6, 0.9, 0.8))
+    coords = np.concatenate([rows[:, :2], rows[:, 2:4], rows[:, 2:4]], 1)
+    coords[:, 2] = 0.6
+    coords[:, 3] = np.random.default_rng(2).uniform(0, 2 * np.pi, len(coords))
+    if layout == "vectors":
+        coords = to_vectors(coords)
+        rows = np.concatenate([rows[:, :2], coords[:, 5:], rows[:, 4:]], 1)
+    flipped = rows.copy()
+    flipped[:, SAMPLE_COLUMNS[layout].index("phi_v" if layout == "angles" else "wv.y")] *= -1
+    np.testing.assert_allclose(ev_mirrored.pdf("first", coords, layout=layout),
+                               ev_plain.pdf("first", pm.mirror_azimuths(coords, layout),
+                                            layout=layout), rtol=1e-12)
+    got = ev_mirrored.sample("first", rows, layout=layout)
+    want = ev_plain.sample("first", flipped, layout=layout)
+    want.direction[:, 1] *= -1  # phi_i, or wi.y
+    np.testing.assert_allclose(got.direction, want.direction, atol=1e-12)
+    np.testing.assert_allclose(got.pdf, want.pdf, rtol=1e-12)
+    np.testing.assert_allclose(got.value, want.value, rtol=1e-12)
+
+
+@pytest.fixture(scope="module")
+def imported(tmp_path_factory):
+    """A written BTFbase folder with every feature of the import: sine_nodes, Hermite luminance
+    along beta, the sRGB output transfer and azimuth_sign -1 (code_btf)."""
+    folder = write_folder(tmp_path_factory.mktemp("btfbase") / "coded", code_btf=True, n_beta=9)
+    mset = MaterialSet.read(folder)
+    assert (mset.grid.beta_spacing, mset.grid.beta_interpolation, mset.output_transfer,
+            mset.azimuth_sign) == ("sine_nodes", "hermite", "srgb", -1)
+    return make_evaluator(mset, "numpy")
+
+
+@pytest.mark.parametrize("quality", ["standard", "half"])
+def test_an_import_samples_its_own_pdf(imported, quality):
+    """On the import the pdf is normalised, the samples follow it, and weight = value / pdf."""
+    view = (0.4, 0.3, 0.8, 2.0)
+    rows, cell = light_grid(view, 8 * 12, 16 * 12)
+    pdf = imported.pdf("mat", rows, quality)
+    assert pdf.sum() * cell == pytest.approx(1, abs=2e-3)
+    n = 100_000
+    s = imported.sample("mat", sample_rows(n, view=view), quality)
+    hist, _, _ = np.histogram2d(np.cos(s.direction[:, 0]), np.mod(s.direction[:, 1], 2 * np.pi),
+                                bins=(8, 16), range=[[0, 1], [0, 2 * np.pi]])
+    expected = pdf.reshape(8, 12, 16, 12).sum((1, 3)) * cell * n
+    assert expected.min() > 20
+    assert ((hist - expected) ** 2 / expected).sum() < 128 + 5 * np.sqrt(2 * 128)
+    coords = np.concatenate([np.tile(view[:2], (n, 1)), s.direction,
+                             np.tile(view[2:], (n, 1))], 1)
+    value, pdf = imported.evaluate_pdf("mat", coords, quality)
+    np.testing.assert_allclose(s.value, value, rtol=1e-12)
+    np.testing.assert_allclose(s.pdf, pdf, rtol=1e-12)
