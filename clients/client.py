@@ -29,6 +29,16 @@ logger = logging.getLogger(__name__)
 
 RETRY_STATUS = (429, 502, 503, 504)
 RAW = {"Content-Type": "application/octet-stream"}
+EVALUATE, SAMPLE = "/evaluate", "/sample"
+
+
+class Sample(NamedTuple):
+    """`Client.sample`'s answer, as `kernels.sampling.Sample`: the light direction (angles:
+    theta_i, phi_i [N, 2]; vectors: [N, 3]), the value there [N, 3] and the pdf [N]."""
+
+    direction: np.ndarray
+    value: np.ndarray
+    pdf: np.ndarray
 
 
 class EvaluateError(MLVQError):
@@ -42,7 +52,8 @@ class EvaluateError(MLVQError):
 
 
 class _Part(NamedTuple):
-    rgb: np.ndarray  # float32 [rows, 3] of one chunk
+    rgb: np.ndarray  # float32 [rows, width] of one chunk: r, g, b (/sample: the direction first,
+    #                the pdf after; /evaluate?pdf=true: the pdf after)
     quality: str     # the preset that decoded it (the answer's X-Quality)
 
 
@@ -79,13 +90,14 @@ class _Base:
             self._next = (self._next + 1) % len(self.urls)
             return k
 
-    def _plan(self, coords: np.ndarray, layout: str, mask: np.ndarray | None) -> _Plan:
-        if layout not in LAYOUT_WIDTH:
-            raise ValueError(f"unknown layout {layout!r} (one of: {', '.join(LAYOUT_WIDTH)})")
+    def _plan(self, coords: np.ndarray, layout: str, mask: np.ndarray | None,
+              widths: dict[str, int] = LAYOUT_WIDTH, what: str = "coords") -> _Plan:
+        if layout not in widths:
+            raise ValueError(f"unknown layout {layout!r} (one of: {', '.join(widths)})")
         coords = np.asarray(coords)
-        width = LAYOUT_WIDTH[layout]
+        width = widths[layout]
         if coords.ndim != 2 or coords.shape[1] != width:
-            raise ValueError(f"coords must have shape [N, {width}] for the {layout} layout, "
+            raise ValueError(f"{what} must have shape [N, {width}] for the {layout} layout, "
                              f"got {list(coords.shape)}")
         rows = None
         if mask is not None:
@@ -99,21 +111,22 @@ class _Base:
         chunks = [(s, min(n, s + self.chunk_rows)) for s in range(0, n, self.chunk_rows)]
         return _Plan(rows, coords, chunks)
 
-    def _attempts(self) -> Iterator[tuple[int, str]]:
+    def _attempts(self, route: str) -> Iterator[tuple[int, str]]:
         """(attempt, URL) for each try of one chunk, moving to the next server each time."""
         k = self._first_url()
         for attempt in range(self.retries + 1):
-            yield attempt, self.urls[(k + attempt) % len(self.urls)] + "/evaluate"
+            yield attempt, self.urls[(k + attempt) % len(self.urls)] + route
 
     def _outcome(self, url: str, rows: int, response: httpx.Response | None,
-                 failure: Exception | None) -> _Part | EvaluateError:
+                 failure: Exception | None, width: int) -> _Part | EvaluateError:
         """One try's result: the rows and the preset that decoded them, or the error worth
         retrying; an error not worth retrying (4xx, a malformed answer) is raised. The sync and
         async loops share it."""
         if failure is not None:
             return EvaluateError(0, f"{url}: {type(failure).__name__}: {failure}")
         if response.status_code == 200:
-            return _Part(self._decode(response, rows), response.headers.get("x-quality", ""))
+            return _Part(self._decode(response, rows, width),
+                         response.headers.get("x-quality", ""))
         error = self._error(response)
         if response.status_code not in RETRY_STATUS:
             raise error
@@ -139,10 +152,10 @@ class _Base:
         return params
 
     def _settle(self, attempt: int, url: str, rows: int, response: httpx.Response | None,
-                failure: Exception | None) -> tuple[_Part | None, float]:
+                failure: Exception | None, width: int = 3) -> tuple[_Part | None, float]:
         """One try, decided for the sync and async loops alike: (the rows, 0), or (None, the
         wait before the next try); the last try's error, or one not worth retrying, is raised."""
-        outcome = self._outcome(url, rows, response, failure)
+        outcome = self._outcome(url, rows, response, failure, width)
         if not isinstance(outcome, EvaluateError):
             return outcome, 0.0
         if attempt >= self.retries:
@@ -176,19 +189,19 @@ class _Base:
         return EvaluateError(response.status_code, message)
 
     @staticmethod
-    def _decode(response: httpx.Response, rows: int) -> np.ndarray:
+    def _decode(response: httpx.Response, rows: int, width: int) -> np.ndarray:
         out = np.frombuffer(response.content, "<f4")
-        if out.size != 3 * rows:
+        if out.size != width * rows:
             raise EvaluateError(response.status_code, f"answer has {out.size} floats for {rows} "
-                                "rows; expected 3 per row")
-        return out.reshape(rows, 3)
+                                f"rows; expected {width} per row")
+        return out.reshape(rows, width)
 
     @staticmethod
     def _assemble(plan: _Plan, n: int, parts: list[_Part],
-                  with_quality: bool) -> np.ndarray | tuple[np.ndarray, str]:
-        out = np.zeros((n, 3), np.float32) if plan.rows is not None else \
-            np.empty((n, 3), np.float32)
-        dest = out if plan.rows is None else np.empty((plan.coords.shape[0], 3), np.float32)
+                  with_quality: bool, width: int = 3) -> np.ndarray | tuple[np.ndarray, str]:
+        out = np.zeros((n, width), np.float32) if plan.rows is not None else \
+            np.empty((n, width), np.float32)
+        dest = out if plan.rows is None else np.empty((plan.coords.shape[0], width), np.float32)
         for (start, stop), part in zip(plan.chunks, parts):
             dest[start:stop] = part.rgb
         if plan.rows is not None:
@@ -236,23 +249,51 @@ class Client(_Base):
         n = np.asarray(coords).shape[0]
         plan = self._plan(coords, layout, mask)
         params = self._params(material, quality, layout, max_error)
-        if len(plan.chunks) <= 1:
-            parts = [self._send(params, plan.coords[a:b]) for a, b in plan.chunks]
-        else:
-            futures = [self._pool.submit(self._send, params, plan.coords[a:b])
-                       for a, b in plan.chunks]
-            parts = [f.result() for f in futures]
-        return self._assemble(plan, n, parts, with_quality)
+        return self._assemble(plan, n, self._chunks(plan, params, EVALUATE, 3), with_quality)
 
-    def _send(self, params: dict[str, str], chunk: np.ndarray) -> _Part:
+    def evaluate_pdf(self, material: str, coords: np.ndarray, *, quality: str | None = None,
+                     layout: str = "angles", mask: np.ndarray | None = None,
+                     max_error: float | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """(float32 [N, 3] as `evaluate`, float32 [N] the pdf per solid angle with which
+        `sample` draws each row's light direction), in one request per chunk
+        (/evaluate?pdf=true)."""
+        plan = self._plan(coords, layout, mask)
+        params = {**self._params(material, quality, layout, max_error), "pdf": "true"}
+        out = self._assemble(plan, np.asarray(coords).shape[0],
+                             self._chunks(plan, params, EVALUATE, 4), False, 4)
+        return out[:, :3], out[:, 3]
+
+    def sample(self, material: str, rows: np.ndarray, *, quality: str | None = None,
+               layout: str = "angles", max_error: float | None = None) -> Sample:
+        """Light directions drawn by importance from the codebooks (POST /sample) for rows of
+        `kernels.sampling.SAMPLE_COLUMNS[layout]`: the texel, the view, xi1 and xi2 in [0, 1)."""
+        from mlvq.kernels.sampling import SAMPLE_WIDTH
+        plan = self._plan(rows, layout, None, SAMPLE_WIDTH, "rows")
+        d = 2 if layout == "angles" else 3
+        out = self._assemble(plan, len(plan.coords),
+                             self._chunks(plan, self._params(material, quality, layout,
+                                                             max_error), SAMPLE, d + 4),
+                             False, d + 4)
+        return Sample(out[:, :d], out[:, d:d + 3], out[:, d + 3])
+
+    def _chunks(self, plan: _Plan, params: dict[str, str], route: str,
+                width: int) -> list[_Part]:
+        if len(plan.chunks) <= 1:
+            return [self._send(params, plan.coords[a:b], route, width) for a, b in plan.chunks]
+        futures = [self._pool.submit(self._send, params, plan.coords[a:b], route, width)
+                   for a, b in plan.chunks]
+        return [f.result() for f in futures]
+
+    def _send(self, params: dict[str, str], chunk: np.ndarray, route: str = EVALUATE,
+              width: int = 3) -> _Part:
         body = chunk.tobytes()
-        for attempt, url in self._attempts():
+        for attempt, url in self._attempts(route):
             response = failure = None
             try:
                 response = self.http.post(url, params=params, content=body, headers=RAW)
             except httpx.TransportError as exc:
                 failure = exc
-            part, delay = self._settle(attempt, url, chunk.shape[0], response, failure)
+            part, delay = self._settle(attempt, url, chunk.shape[0], response, failure, width)
             if part is not None:
                 return part
             time.sleep(delay)
@@ -301,7 +342,7 @@ class AsyncClient(_Base):
 
     async def _send(self, params: dict[str, str], chunk: np.ndarray) -> _Part:
         body = chunk.tobytes()
-        for attempt, url in self._attempts():
+        for attempt, url in self._attempts(EVALUATE):
             response = failure = None
             try:
                 response = await self.http.post(url, params=params, content=body, headers=RAW)

@@ -6,8 +6,8 @@
     bsdf = mi.load_dict({"type": "mlvq", "filename": "wool.mlvq", "material": "wool"})
     mlvq.clients.mitsuba.register()          # again after a change of variant
 
-Parameters: `filename` (a .mlvq file) or `url` (mlvq servers, comma-separated, as `Client`
-takes them); `material` (default: the set's only material); `quality` (a preset or `auto`) and
+Parameters: `filename` (a .mlvq file or a BTFbase folder) or `url` (mlvq servers,
+comma-separated, as `Client` takes them: values, pdf and samples through /evaluate and /sample); `material` (default: the set's only material); `quality` (a preset or `auto`) and
 `max_error`; `uv_scale` (default 1); `sampling`: `importance` (default, from the codebooks:
 kernels/sampling.py) or `cosine`; `backend` (local files: `numpy`, the float64 reference, or
 `opencl` for eval and the values at sampled directions).
@@ -107,6 +107,10 @@ class LocalSource:
     def pdf(self, material, coords, quality, max_error):
         return self.reference.pdf(material, coords, quality, VECTORS, max_error=max_error)
 
+    def evaluate_pdf(self, material, coords, quality, max_error, mask):
+        return (self.evaluate(material, coords, quality, max_error, mask),
+                self.pdf(material, coords, quality, max_error))
+
     def sample(self, material, rows, quality, max_error):
         if self.values is self.reference:
             return self.reference.sample(material, rows, quality, VECTORS, max_error=max_error)
@@ -117,8 +121,9 @@ class LocalSource:
 
 
 class ServiceSource:
-    """mlvq servers through the pipelined `Client`: values only (the service has no sampling
-    route yet), so it goes with `sampling="cosine"`."""
+    """mlvq servers through the pipelined `Client`: values from /evaluate, the pdf beside them
+    from /evaluate?pdf=true, and directions from /sample, which draws them as the local
+    reference does (for the same float32 rows, the same directions)."""
 
     def __init__(self, urls: list[str]):
         from mlvq.clients.client import Client
@@ -131,6 +136,26 @@ class ServiceSource:
     def evaluate(self, material, coords, quality, max_error, mask):
         return self.client.evaluate(material, coords.astype(np.float32), quality=quality,
                                     layout=VECTORS, mask=mask, max_error=max_error)
+
+    def evaluate_pdf(self, material, coords, quality, max_error, mask):
+        return self.client.evaluate_pdf(material, coords.astype(np.float32), quality=quality,
+                                        layout=VECTORS, mask=mask, max_error=max_error)
+
+    def pdf(self, material, coords, quality, max_error):
+        return self.evaluate_pdf(material, coords, quality, max_error, None)[1]
+
+    def sample(self, material, rows, quality, max_error):
+        """Only the rows to sample are sent (the plugin marks the others NaN, which the
+        service refuses); the others come back NaN, as the local sampler answers them."""
+        live = np.isfinite(rows).all(axis=1)
+        out = Sample(np.full((len(rows), 3), np.nan), np.full((len(rows), 3), np.nan),
+                     np.full(len(rows), np.nan))
+        if live.any():
+            got = self.client.sample(material, rows[live].astype(np.float32), quality=quality,
+                                     layout=VECTORS, max_error=max_error)
+            for mine, theirs in zip(out, got):
+                mine[live] = theirs
+        return out
 
 
 def open_source(props, urls: list[str] | None) -> LocalSource | ServiceSource:
@@ -179,9 +204,6 @@ def make_bsdf_class(urls: list[str] | None = None):
             if self.sampling not in SAMPLINGS:
                 raise ValueError(f"mlvq BSDF: sampling {self.sampling!r} is not one of "
                                  f"{', '.join(SAMPLINGS)}")
-            if self.sampling == "importance" and isinstance(self.source, ServiceSource):
-                raise ValueError("mlvq BSDF: url= has no importance sampling yet (the service "
-                                 "has no sampling route): add sampling=\"cosine\"")
             flags = (mi.BSDFFlags.GlossyReflection | mi.BSDFFlags.FrontSide
                      | mi.BSDFFlags.SpatiallyVarying | mi.BSDFFlags.Anisotropic)
             self.m_components = [flags]
@@ -195,16 +217,18 @@ def make_bsdf_class(urls: list[str] | None = None):
             live = mask_of(active, n) & (wi[:, 2] > 0)
             return n, wi, uv, live
 
-        def _values(self, coords, live):
-            rgb = self.source.evaluate(self.material, coords, self.quality, self.max_error, live)
+        def _values(self, coords, live, rgb=None):
+            if rgb is None:
+                rgb = self.source.evaluate(self.material, coords, self.quality, self.max_error,
+                                           live)
             return np.where(live[:, None], np.nan_to_num(np.asarray(rgb, np.float64)), 0)
 
-        def _pdf(self, coords, live):
+        def _pdf(self, coords, live, pdf=None):
             if self.sampling == "cosine":
                 pdf = np.maximum(coords[:, 4], 0) / np.pi
-            else:
+            elif pdf is None:
                 pdf = self.source.pdf(self.material, coords, self.quality, self.max_error)
-            return np.where(live, np.nan_to_num(pdf), 0)
+            return np.where(live, np.nan_to_num(np.asarray(pdf, np.float64)), 0)
 
         def _eval_rows(self, ctx, si, wo, active):
             n, wi, uv, live = self._query(si, active, wo)
@@ -222,13 +246,18 @@ def make_bsdf_class(urls: list[str] | None = None):
 
         def eval_pdf(self, ctx, si, wo, active=True):
             coords, live = self._eval_rows(ctx, si, wo, active)
-            return (to_drjit(mi.Color3f, self._values(coords, live)),
-                    to_drjit(mi.Float, self._pdf(coords, live)))
+            rgb = pdf = None
+            if self.sampling == "importance":  # one call for both (a service: one request)
+                rgb, pdf = self.source.evaluate_pdf(self.material, coords, self.quality,
+                                                    self.max_error, live)
+            return (to_drjit(mi.Color3f, self._values(coords, live, rgb)),
+                    to_drjit(mi.Float, self._pdf(coords, live, pdf)))
 
         def sample(self, ctx, si, sample1, sample2, active=True):
             n, wi, uv, live = self._query(si, active, sample2)
             live &= ctx.is_enabled(mi.BSDFFlags.GlossyReflection, 0)
-            xi = np.clip(rows_of(sample2, 2, n), 0, np.nextafter(1.0, 0))
+            # below 1 in float32, which the service's rows are
+            xi = np.clip(rows_of(sample2, 2, n), 0, np.nextafter(np.float32(1), np.float32(0)))
             if self.sampling == "importance":
                 rows = np.concatenate([uv, wi, xi], axis=1)
                 s = self.source.sample(self.material, np.where(live[:, None], rows, np.nan),

@@ -1,7 +1,7 @@
 """`mlvq mitsuba`: render a Mitsuba 3 XML scene whose materials are `<bsdf type="mlvq">`.
 
     mlvq mitsuba examples/mitsuba/sphere.xml -o sphere.exr --png sphere.png --spp 64
-    mlvq mitsuba scene.xml -o frame.exr --url http://10.0.0.5:8000 -D sampling=cosine
+    mlvq mitsuba scene.xml -o frame.exr --url http://10.0.0.5:8000
 
 Mitsuba's own `mitsuba` command cannot load Python plugins; this one registers the plugin
 (mlvq.clients.mitsuba) and renders with `mi.render` in passes of --pass-spp samples per pixel,

@@ -19,7 +19,7 @@ from fastapi.responses import JSONResponse, Response
 from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.requests import ClientDisconnect
 
-from mlvq.service import json_process, openapi, wire
+from mlvq.service import json_process, openapi, sampling, wire
 from mlvq.service.config import ServiceConfig
 from mlvq.service.core import Core
 from mlvq.service.dataplane import DataPlane
@@ -194,6 +194,7 @@ def create_app(config: ServiceConfig, core: Core | None = None) -> FastAPI:
     if config.token:
         app.add_middleware(BearerAuth, dataplane=dataplane)
     _error_handlers(app, dataplane)
+    _sampling_routes(app, dataplane)
     _rest_routes(app, dataplane)
     _v2_routes(app, dataplane)
     _repository_routes(app, dataplane)
@@ -263,6 +264,8 @@ def _rest_routes(app: FastAPI, dataplane: DataPlane) -> None:
     @app.post("/evaluate", **openapi.EVALUATE)
     async def evaluate(request: Request) -> Response:
         """Evaluate coordinate rows of one material: linear RGB, one row per coordinate row."""
+        if sampling.wants_pdf(request.query_params):  # and the pdf beside it (sampling.py)
+            return await evaluate_with_pdf(request, dataplane)
         started = time.perf_counter()
         media = wire.body_media(request.headers.get("content-type"))
         with dataplane.bodies.account() as take:
@@ -293,6 +296,51 @@ def _rest_routes(app: FastAPI, dataplane: DataPlane) -> None:
     @app.get("/metrics")
     async def prometheus() -> Response:
         return Response(dataplane.metrics.exposition(), media_type="text/plain; version=0.0.4")
+
+
+def _sampling_routes(app: FastAPI, dataplane: DataPlane) -> None:
+    """POST /sample (service/sampling.py); /evaluate?pdf=true is `evaluate_with_pdf`."""
+    app.state.sampling = sampling.Sampling(dataplane.core)
+
+    @app.post("/sample")
+    async def sample(request: Request) -> Response:
+        """Draw light directions by importance for rows (u, v, view, xi1, xi2) of one material:
+        per row the direction, the value there and the pdf per solid angle."""
+        media = wire.body_media(request.headers.get("content-type"))
+        with dataplane.bodies.account() as take:
+            body = await read_body(request, dataplane.config.max_body_bytes, take)
+            answer = wire.answer_media(request.headers.get("accept"), media)
+            loop = asyncio.get_running_loop()
+            query = await loop.run_in_executor(None, sampling.sample_query_from_rest, body,
+                                               media, dict(request.query_params))
+            material, preset, columns = await guarded(
+                request, request.app.state.sampling.sample(query))
+            parts = await loop.run_in_executor(
+                None, sampling.answer_parts, columns,
+                len(sampling.DIRECTION_COLUMNS[query.layout]), answer)
+        dataplane.metrics.requests.labels("rest", material, "1").inc()
+        return PartsResponse(parts, answer, {"X-Material": material, "X-Quality": preset})
+
+
+async def evaluate_with_pdf(request: Request, dataplane: DataPlane) -> Response:
+    """POST /evaluate?pdf=true: the answer gains a fourth column (JSON: "pdf"), the pdf per
+    solid angle with which /sample draws each row's light direction."""
+    media = wire.body_media(request.headers.get("content-type"))
+    with dataplane.bodies.account() as take:
+        body = await read_body(request, dataplane.config.max_body_bytes, take)
+        answer_media = wire.answer_media(request.headers.get("accept"), media)
+        loop = asyncio.get_running_loop()
+        query = await loop.run_in_executor(None, wire.query_from_rest, body, media,
+                                           dict(request.query_params),
+                                           request.headers.get("mask-length"))
+        answer = await guarded(request, dataplane.core.evaluate(query))
+        pdf = await request.app.state.sampling.pdf(query, answer)
+        columns = np.concatenate([answer.rgb, pdf[:, None]], axis=1)
+        parts = await loop.run_in_executor(None, sampling.answer_parts, columns, 0,
+                                           answer_media)
+    dataplane.metrics.requests.labels("rest", answer.material, "1").inc()
+    return PartsResponse(parts, answer_media,
+                         {"X-Material": answer.material, "X-Quality": answer.quality})
 
 
 def _v2_routes(app: FastAPI, dataplane: DataPlane) -> None:

@@ -51,6 +51,8 @@ def files(tmp_path_factory):
     out["lambertian"] = folder / "lambertian.mlvq"
     analytic_material_set(lambda tv, a, b: RHO / np.pi * np.cos(a) * np.cos(b),
                           Grid(1, 5, 33, 33)).write(out["lambertian"])
+    # sine_nodes, Hermite luminance along beta, sRGB output and azimuth_sign -1 (material "mat")
+    out["btfbase"] = write_folder(folder / "coded", code_btf=True, n_beta=9)
     return out
 
 
@@ -217,12 +219,9 @@ def test_chi2_on_encoder_output(quality, material):
 
 @needs_llvm
 @pytest.mark.parametrize("quality", ["standard", "half"])
-def test_chi2_on_a_written_btfbase_folder(tmp_path_factory, quality):
-    """sine_nodes spacing, Hermite luminance along beta, sRGB output and azimuth_sign -1."""
+def test_chi2_on_a_written_btfbase_folder(files, quality):
     mm.use_variant(VECTORIZED)
-    folder = write_folder(tmp_path_factory.mktemp("btfbase") / "coded", code_btf=True,
-                          n_beta=9)
-    chi2_passes(folder, np.array([0.3, -0.5, 0.6]), quality, material="mat")
+    chi2_passes(files["btfbase"], np.array([0.3, -0.5, 0.6]), quality, material="mat")
 
 
 @needs_llvm
@@ -251,6 +250,26 @@ def test_a_lambertian_tree_renders_like_mitsubas_diffuse(files):
     assert np.abs(ours - diffuse).mean() / diffuse.mean() < 0.05
     darker = render({"type": "diffuse", "reflectance": {"type": "rgb", "value": 0.95 * RHO}})
     assert abs(darker.mean() / diffuse.mean() - 1) > 3 * abs(ours.mean() / diffuse.mean() - 1)
+
+
+@needs_llvm
+@pytest.mark.parametrize("spacing", ["sine", "btfbase"])
+def test_the_service_renders_the_local_image_with_importance_sampling(files, spacing):
+    """url= samples through /sample and takes eval and pdf from /evaluate?pdf=true: the same
+    samples give the same image as the local file decoded by the same backend (the service's
+    answers are float32 on the wire, hence the tolerance)."""
+    from mlvq.service.config import ServiceConfig
+    from mlvq.service.server import ServerThread
+    mm.use_variant(VECTORIZED)
+    path, material = files[spacing], "mat" if spacing == "btfbase" else "first"
+    backend = available_backend()
+    config = ServiceConfig(materials=[str(path)], port=0, grpc_port=-1, backend=backend)
+    with ServerThread(config) as server:
+        remote = render({"type": "mlvq", "url": server.url, "material": material}, res=16,
+                        spp=8)
+    here = render(local(path, material=material, backend=backend), res=16, spp=8)
+    assert here.max() > 0
+    np.testing.assert_allclose(remote, here, rtol=1e-3, atol=1e-5 * here.max())
 
 
 def test_scalar_variant_renders(files):

@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # The sphere scene (sphere.xml) in Mitsuba 3 with `mlvq mitsuba`: locally with importance
 # sampling from the codebooks and with cosine sampling, then through an `mlvq serve` started
-# here on loopback (the service evaluates; it has no sampling route yet, so cosine sampling).
+# here on loopback, with importance sampling through its /sample route.
 #
 #   bash examples/mitsuba/render.sh            # SPP, WIDTH, HEIGHT, OUT, PORT override
 #
@@ -18,6 +18,6 @@ mkdir -p "$OUT"
 "$MLVQ" mitsuba "$SCENE" "${SIZE[@]}" -D sampling=cosine -o "$OUT/cosine.exr" --png "$OUT/cosine.png"
 
 serve_until_ready "$PORT"   # the packaged default set, as sphere.xml uses
-"$MLVQ" mitsuba "$SCENE" "${SIZE[@]}" -D sampling=cosine --url "http://127.0.0.1:$PORT" \
+"$MLVQ" mitsuba "$SCENE" "${SIZE[@]}" --url "http://127.0.0.1:$PORT" \
   -o "$OUT/service.exr" --png "$OUT/service.png"
 echo "wrote $OUT/importance.exr $OUT/cosine.exr $OUT/service.exr (and .png)" >&2
