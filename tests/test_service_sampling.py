@@ -114,6 +114,8 @@ def test_bad_shapes_and_parameters(served):
     assert r.status_code == 400 and "unknown quality" in r.json()["error"]
     r = post(http, "/sample", sample_rows(2), material="nothing")
     assert r.status_code == 404 and "nothing" in r.json()["error"]
+    r = http.post("/sample", params={"material": "first"}, content=b"", headers=RAW)
+    assert r.status_code == 200 and r.content == b""
     r = post(http, "/evaluate", random_coords(3), pdf="maybe")
     assert r.status_code == 400 and "pdf 'maybe' must be true or false" in r.json()["error"]
 
