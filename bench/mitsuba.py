@@ -7,8 +7,9 @@ Three measurements, each a table printed row by row, all in one JSON:
   rendered by `mi.render`; the frame time (median of --repeats) and the share of it spent in the
   plugin's calls to mlvq, for the values decoded by the float64 reference in this process, by
   the OpenCL kernel in this process, and by `mlvq serve` over HTTP (loopback), all with cosine
-  sampling (the service has no sampling route), and the kernel with importance sampling
-  ("kernel+is"). Shared memory is not measured (the plugin has no such path yet);
+  sampling, and the kernel and the service with importance sampling ("kernel+is", "http+is":
+  /sample and /evaluate?pdf=true). Shared memory is not measured (the plugin has no such path
+  yet);
 - the sampling rate: rows per second of `sample` against `evaluate`, same material, same run,
   for the reference and for the kernel (whose sample draws directions and pdf with the
   reference and decodes the values on the device); the target is >= 50%;
@@ -237,6 +238,7 @@ def run_mitsuba(resolutions, repeats: int, paths: list[str], device: str | None,
             server.__enter__()
             specs["http"] = {"type": "mlvq", "url": server.url, "material": "default",
                              "uv_scale": 4.0, "sampling": "cosine"}
+            specs["http+is"] = {**specs["http"], "sampling": "importance"}
         try:
             frame_rows(mi, resolutions, repeats, specs, table, result["frames"])
         finally:

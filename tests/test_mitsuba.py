@@ -344,7 +344,7 @@ def test_bench_scene_renderer_mitsuba_small(tmp_path, capsys):
     text = capsys.readouterr().out
     result = json.loads(out.read_text())
     paths = {f["path"] for f in result["frames"]}
-    assert {"reference", "http"} <= paths and "shm" not in paths
+    assert {"reference", "http", "http+is"} <= paths and "shm" not in paths
     assert "path shm: not measured" in text
     for f in result["frames"]:
         assert f["frame_ms"] > 0 and 0 < f["mlvq_share"] < 1
