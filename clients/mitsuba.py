@@ -7,7 +7,8 @@
     mlvq.clients.mitsuba.register()          # again after a change of variant
 
 Parameters: `filename` (a .mlvq file or a BTFbase folder) or `url` (mlvq servers,
-comma-separated, as `Client` takes them: values, pdf and samples through /evaluate and /sample); `material` (default: the set's only material); `quality` (a preset or `auto`) and
+comma-separated, as `Client` takes them: values, pdf and samples through /evaluate and
+/sample); `material` (default: the set's only material); `quality` (a preset or `auto`) and
 `max_error`; `uv_scale` (default 1); `sampling`: `importance` (default, from the codebooks:
 kernels/sampling.py) or `cosine`; `backend` (local files: `numpy`, the float64 reference, or
 `opencl` for eval and the values at sampled directions).
