@@ -211,6 +211,28 @@ class _Base:
         return out, ",".join(sorted({p.quality for p in parts if p.quality}))
 
 
+    # -- /evaluate?pdf=true and /sample, for both clients ----------------------------------------
+    def _pdf_call(self, material, coords, quality, layout, mask, max_error):
+        return (self._plan(coords, layout, mask),
+                {**self._params(material, quality, layout, max_error), "pdf": "true"})
+
+    def _pdf_answer(self, plan: _Plan, n: int, parts: list[_Part]):
+        out = self._assemble(plan, n, parts, False, 4)
+        return out[:, :3], out[:, 3]
+
+    def _sample_call(self, material, rows, quality, layout, max_error):
+        """The plan, parameters and answer width (direction, r, g, b, pdf) of /sample."""
+        from mlvq.kernels.sampling import SAMPLE_WIDTH
+        plan = self._plan(rows, layout, None, SAMPLE_WIDTH, "rows")
+        return (plan, self._params(material, quality, layout, max_error),
+                (2 if layout == "angles" else 3) + 4)
+
+    def _sample_answer(self, plan: _Plan, parts: list[_Part], width: int) -> Sample:
+        out = self._assemble(plan, len(plan.coords), parts, False, width)
+        d = width - 4
+        return Sample(out[:, :d], out[:, d:d + 3], out[:, d + 3])
+
+
 class Client(_Base):
     """Blocking client; chunks of one call run on up to `concurrency` threads."""
 
@@ -257,24 +279,16 @@ class Client(_Base):
         """(float32 [N, 3] as `evaluate`, float32 [N] the pdf per solid angle with which
         `sample` draws each row's light direction), in one request per chunk
         (/evaluate?pdf=true)."""
-        plan = self._plan(coords, layout, mask)
-        params = {**self._params(material, quality, layout, max_error), "pdf": "true"}
-        out = self._assemble(plan, np.asarray(coords).shape[0],
-                             self._chunks(plan, params, EVALUATE, 4), False, 4)
-        return out[:, :3], out[:, 3]
+        plan, params = self._pdf_call(material, coords, quality, layout, mask, max_error)
+        return self._pdf_answer(plan, np.asarray(coords).shape[0],
+                                self._chunks(plan, params, EVALUATE, 4))
 
     def sample(self, material: str, rows: np.ndarray, *, quality: str | None = None,
                layout: str = "angles", max_error: float | None = None) -> Sample:
         """Light directions drawn by importance from the codebooks (POST /sample) for rows of
         `kernels.sampling.SAMPLE_COLUMNS[layout]`: the texel, the view, xi1 and xi2 in [0, 1)."""
-        from mlvq.kernels.sampling import SAMPLE_WIDTH
-        plan = self._plan(rows, layout, None, SAMPLE_WIDTH, "rows")
-        d = 2 if layout == "angles" else 3
-        out = self._assemble(plan, len(plan.coords),
-                             self._chunks(plan, self._params(material, quality, layout,
-                                                             max_error), SAMPLE, d + 4),
-                             False, d + 4)
-        return Sample(out[:, :d], out[:, d:d + 3], out[:, d + 3])
+        plan, params, width = self._sample_call(material, rows, quality, layout, max_error)
+        return self._sample_answer(plan, self._chunks(plan, params, SAMPLE, width), width)
 
     def _chunks(self, plan: _Plan, params: dict[str, str], route: str,
                 width: int) -> list[_Part]:
@@ -332,23 +346,43 @@ class AsyncClient(_Base):
         n = np.asarray(coords).shape[0]
         plan = self._plan(coords, layout, mask)
         params = self._params(material, quality, layout, max_error)
+        return self._assemble(plan, n, await self._chunks(plan, params, EVALUATE, 3),
+                              with_quality)
+
+    async def evaluate_pdf(self, material: str, coords: np.ndarray, *,
+                           quality: str | None = None, layout: str = "angles",
+                           mask: np.ndarray | None = None,
+                           max_error: float | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """As `Client.evaluate_pdf`."""
+        plan, params = self._pdf_call(material, coords, quality, layout, mask, max_error)
+        return self._pdf_answer(plan, np.asarray(coords).shape[0],
+                                await self._chunks(plan, params, EVALUATE, 4))
+
+    async def sample(self, material: str, rows: np.ndarray, *, quality: str | None = None,
+                     layout: str = "angles", max_error: float | None = None) -> Sample:
+        """As `Client.sample`."""
+        plan, params, width = self._sample_call(material, rows, quality, layout, max_error)
+        return self._sample_answer(plan, await self._chunks(plan, params, SAMPLE, width), width)
+
+    async def _chunks(self, plan: _Plan, params: dict[str, str], route: str,
+                      width: int) -> list[_Part]:
         gate = asyncio.Semaphore(self.concurrency)
 
         async def one(a: int, b: int) -> _Part:
             async with gate:
-                return await self._send(params, plan.coords[a:b])
-        parts = await asyncio.gather(*(one(a, b) for a, b in plan.chunks))
-        return self._assemble(plan, n, list(parts), with_quality)
+                return await self._send(params, plan.coords[a:b], route, width)
+        return list(await asyncio.gather(*(one(a, b) for a, b in plan.chunks)))
 
-    async def _send(self, params: dict[str, str], chunk: np.ndarray) -> _Part:
+    async def _send(self, params: dict[str, str], chunk: np.ndarray, route: str = EVALUATE,
+                    width: int = 3) -> _Part:
         body = chunk.tobytes()
-        for attempt, url in self._attempts(EVALUATE):
+        for attempt, url in self._attempts(route):
             response = failure = None
             try:
                 response = await self.http.post(url, params=params, content=body, headers=RAW)
             except httpx.TransportError as exc:
                 failure = exc
-            part, delay = self._settle(attempt, url, chunk.shape[0], response, failure)
+            part, delay = self._settle(attempt, url, chunk.shape[0], response, failure, width)
             if part is not None:
                 return part
             await asyncio.sleep(delay)

@@ -4,6 +4,7 @@ naming the first bad row and column and lose nothing else, and the Python client
 
 from __future__ import annotations
 
+import asyncio
 import io
 import json
 
@@ -11,7 +12,7 @@ import httpx
 import numpy as np
 import pytest
 
-from mlvq.clients.client import Client, EvaluateError
+from mlvq.clients.client import AsyncClient, Client, EvaluateError
 from mlvq.kernels.reference import ReferenceEvaluator
 from mlvq.service.config import ServiceConfig
 from mlvq.service.server import ServerThread
@@ -160,3 +161,19 @@ def test_client_sample_and_evaluate_pdf_in_chunks(served):
         with pytest.raises(ValueError, match="rows must have shape \\[N, 7\\]"):
             client.sample("first", rows[:, :6], layout="vectors")
     assert json.loads(json.dumps(s.pdf.tolist()))  # plain floats
+
+
+def test_async_client_sample_and_evaluate_pdf(served):
+    server, _, ref = served
+    rows = sample_rows(700, seed=9)
+
+    async def run():
+        async with AsyncClient(server.url, chunk_rows=256) as client:
+            s = await client.sample("first", rows)
+            coords = np.concatenate([rows[:, :2], s.direction, rows[:, 2:4]], 1)
+            return s, await client.evaluate_pdf("first", coords)
+    s, (rgb, pdf) = asyncio.run(run())
+    np.testing.assert_array_equal(s.pdf, ref.sample("first", rows.astype(np.float64)).pdf
+                                  .astype(np.float32))
+    np.testing.assert_allclose(pdf, s.pdf, rtol=1e-5)
+    np.testing.assert_allclose(rgb, s.value, rtol=1e-5, atol=1e-7)
