@@ -11,8 +11,9 @@ Three measurements, each a table printed row by row, all in one JSON:
   /sample and /evaluate?pdf=true). Shared memory is not measured (the plugin has no such path
   yet);
 - the sampling rate: rows per second of `sample` against `evaluate`, same material, same run,
-  for the reference and for the kernel (whose sample draws directions and pdf with the
-  reference and decodes the values on the device); the target is >= 50%;
+  for the reference, for the kernel (whose sample draws directions and pdf with the
+  reference and decodes the values on the device) and for the service (/sample against
+  /evaluate, through the pipelined Client); the target is >= 50%;
 - equal-time convergence: the scene path traced at max depth 4 under the point light and a
   dim sky, and under a sky alone, on the packaged (encoder-made) material and a glossy lobe,
   with importance and with cosine sampling; the RMSE against a high-spp image as spp doubles, against time, and how much
@@ -125,18 +126,25 @@ def _timed(call) -> float:
     return time.perf_counter() - t0
 
 
-def sampling_rows(path: Path, material: str, table: Table, out: list, device) -> None:
-    from mlvq.clients.mitsuba import LocalSource
+def sampling_rows(path: Path, material: str, table: Table, out: list, device,
+                  url: str | None = None) -> None:
+    """The plugin's sources: the reference and the kernel in process, and `mlvq serve` at
+    `url` (/evaluate against /sample) when given."""
+    from mlvq.clients.mitsuba import LocalSource, ServiceSource
     coords = to_vectors(random_coords(SAMPLE_ROWS, 7)).astype(np.float64)
     xi = np.random.default_rng(8).uniform(0, 1, (SAMPLE_ROWS, 2))
     rows = np.concatenate([coords[:, :2], coords[:, 5:8], xi], axis=1)
-    for backend in ("numpy", "opencl") if device else ("numpy",):
-        source = LocalSource(str(path), backend)
+    sources = {"reference": lambda: LocalSource(str(path), "numpy")}
+    if device:
+        sources["kernel"] = lambda: LocalSource(str(path), "opencl")
+    if url:
+        sources["http"] = lambda: ServiceSource([url])
+    for name, make in sources.items():
+        source = make()
         evaluate = rate(lambda: source.evaluate(material, coords, "standard", None, None),
                         SAMPLE_ROWS)
         sample = rate(lambda: source.sample(material, rows, "standard", None), SAMPLE_ROWS)
-        row = {"backend": "reference" if backend == "numpy" else "kernel",
-               "evaluate_Mps": evaluate / 1e6, "sample_Mps": sample / 1e6,
+        row = {"backend": name, "evaluate_Mps": evaluate / 1e6, "sample_Mps": sample / 1e6,
                "ratio": sample / evaluate}
         table.add(row)
         out.append(row)
@@ -241,17 +249,18 @@ def run_mitsuba(resolutions, repeats: int, paths: list[str], device: str | None,
             specs["http+is"] = {**specs["http"], "sampling": "importance"}
         try:
             frame_rows(mi, resolutions, repeats, specs, table, result["frames"])
+
+            table = Table([Column("backend", "values by", "<9"),
+                           Column("evaluate_Mps", "evaluate M/s", ".3f"),
+                           Column("sample_Mps", "sample M/s", ".3f"),
+                           Column("ratio", "sample/evaluate", ".0%")])
+            table.note(f"\nsampling rate, {SAMPLE_ROWS:,} random rows, default material, "
+                       "vectors layout (target: sample >= 50% of evaluate)")
+            sampling_rows(default, "default", table, result["sampling"], device,
+                          server.url if server is not None else None)
         finally:
             if server is not None:
                 server.__exit__()
-
-        table = Table([Column("backend", "values by", "<9"),
-                       Column("evaluate_Mps", "evaluate M/s", ".3f"),
-                       Column("sample_Mps", "sample M/s", ".3f"),
-                       Column("ratio", "sample/evaluate", ".0%")])
-        table.note(f"\nsampling rate, {SAMPLE_ROWS:,} random rows, default material, vectors "
-                   "layout (target: sample >= 50% of evaluate)")
-        sampling_rows(default, "default", table, result["sampling"], device)
 
         table = Table([Column("material", "material", "<8"), Column("lighting", "light", "<9"),
                        Column("sampling", "sampling", "<10"),

@@ -349,6 +349,7 @@ def test_bench_scene_renderer_mitsuba_small(tmp_path, capsys):
     for f in result["frames"]:
         assert f["frame_ms"] > 0 and 0 < f["mlvq_share"] < 1
     assert all(r["evaluate_Mps"] > 0 and r["sample_Mps"] > 0 for r in result["sampling"])
+    assert "http" in {r["backend"] for r in result["sampling"]}
     assert len(result["convergence"]) == 4
     for name in ("default, point+sky", "glossy, sky"):
         curves = result["convergence"][name]["curves"]
