@@ -24,6 +24,7 @@ import time
 from pathlib import Path
 from typing import Any, Callable
 
+import numpy as np
 from google.protobuf.message import DecodeError
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
@@ -33,7 +34,7 @@ from mlvq.cli import add_command
 from mlvq.errors import MLVQFormatError
 from mlvq.materialset import ArchiveLimits, MaterialSet, read_npy_header
 from mlvq.service import open_inference_pb2 as pb
-from mlvq.service import wire
+from mlvq.service import sampling, wire
 from mlvq.service.errors import ServiceError
 from mlvq.service.shared_memory import SharedMemoryRegistry
 from mlvq.testing import random_coords, random_material_set
@@ -42,12 +43,16 @@ from mlvq.testing import random_coords, random_material_set
 REFUSALS: tuple[type[BaseException], ...] = (ServiceError, MLVQFormatError, DecodeError)
 
 _X = random_coords(5, seed=1)
+_S = np.column_stack([_X[:, :2], _X[:, 4:6], np.linspace(0, 0.9, 10).reshape(5, 2)]).astype(
+    np.float32)  # /sample rows: texel, view, xi1, xi2
 _ARCHIVE = io.BytesIO()
 random_material_set(0, materials={"first": (4, 3)}).write(_ARCHIVE)
 VALID = {
     "octets": _X.tobytes(),
     "npy": wire.npy_header(_X.shape) + _X.tobytes(),
     "json": json.dumps({"material": "first", "coords": _X.tolist(), "layout": "angles"}).encode(),
+    "sample octets": _S.tobytes(),
+    "sample json": json.dumps({"material": "first", "rows": _S.tolist()}).encode(),
     "v2": json.dumps({"inputs": [{"name": "COORDS", "datatype": "FP32", "shape": [5, 6],
                                   "data": _X.reshape(-1).tolist()},
                                  {"name": "MASK", "datatype": "BOOL", "shape": [5],
@@ -99,6 +104,10 @@ def _evaluate(media: str) -> Callable[..., Any]:
     return lambda body, params, mask: wire.query_from_rest(bytearray(body), media, params, mask)
 
 
+def _sample(media: str) -> Callable[..., Any]:
+    return lambda body, params: sampling.sample_query_from_rest(bytearray(body), media, params)
+
+
 def _grpc(data: bytes) -> Any:
     return wire.query_from_grpc("first", pb.ModelInferRequest.FromString(data),
                                 SharedMemoryRegistry())
@@ -110,6 +119,9 @@ PARSERS: dict[str, tuple[tuple[st.SearchStrategy, ...], Callable[..., Any]]] = {
                                _evaluate(wire.OCTETS)),
     "REST .npy body": ((inputs(VALID["npy"]), PARAMS, HEADER_LENGTHS), _evaluate(wire.NPY)),
     "REST JSON body": ((_json_body(VALID["json"]), PARAMS, st.none()), _evaluate(wire.JSON)),
+    "REST /sample octet-stream body": ((inputs(VALID["sample octets"]), PARAMS),
+                                       _sample(wire.OCTETS)),
+    "REST /sample JSON body": ((_json_body(VALID["sample json"]), PARAMS), _sample(wire.JSON)),
     "v2 JSON and binary body": (
         (_json_body(VALID["v2"]), HEADER_LENGTHS),
         lambda body, hl: wire.query_from_v2_rest("first", body, hl, SharedMemoryRegistry())),
