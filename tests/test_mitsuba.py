@@ -15,6 +15,7 @@ import pytest
 mi = pytest.importorskip("mitsuba")
 mm = pytest.importorskip("mlvq.clients.mitsuba")
 from mitsuba.chi2 import BSDFAdapter, ChiSquareTest, SphericalDomain  # noqa: E402
+from test_btfbase import REAL, real_folders, write_folder  # noqa: E402,F401 (a fixture)
 
 from mlvq.cli import main  # noqa: E402
 from mlvq.kernels import make_evaluator  # noqa: E402
@@ -50,6 +51,8 @@ def files(tmp_path_factory):
     out["lambertian"] = folder / "lambertian.mlvq"
     analytic_material_set(lambda tv, a, b: RHO / np.pi * np.cos(a) * np.cos(b),
                           Grid(1, 5, 33, 33)).write(out["lambertian"])
+    # sine_nodes, Hermite luminance along beta, sRGB output and azimuth_sign -1 (material "mat")
+    out["btfbase"] = write_folder(folder / "coded", code_btf=True, n_beta=9)
     return out
 
 
@@ -215,6 +218,21 @@ def test_chi2_on_encoder_output(quality, material):
 
 
 @needs_llvm
+@pytest.mark.parametrize("quality", ["standard", "half"])
+def test_chi2_on_a_written_btfbase_folder(files, quality):
+    mm.use_variant(VECTORIZED)
+    chi2_passes(files["btfbase"], np.array([0.3, -0.5, 0.6]), quality, material="mat")
+
+
+@needs_llvm
+@pytest.mark.parametrize("quality", ["standard", "half"])
+@pytest.mark.parametrize("name", REAL)
+def test_chi2_on_a_real_btfbase_folder(real_folders, name, quality):
+    mm.use_variant(VECTORIZED)
+    chi2_passes(real_folders / name, np.array([-0.4, 0.3, 0.7]), quality, material=name)
+
+
+@needs_llvm
 def test_chi2_of_cosine_sampling(files):
     mm.use_variant(VECTORIZED)
     chi2_passes(files["angle"], np.array([0.1, 0.1, 1.0]), "standard", "cosine")
@@ -232,6 +250,26 @@ def test_a_lambertian_tree_renders_like_mitsubas_diffuse(files):
     assert np.abs(ours - diffuse).mean() / diffuse.mean() < 0.05
     darker = render({"type": "diffuse", "reflectance": {"type": "rgb", "value": 0.95 * RHO}})
     assert abs(darker.mean() / diffuse.mean() - 1) > 3 * abs(ours.mean() / diffuse.mean() - 1)
+
+
+@needs_llvm
+@pytest.mark.parametrize("spacing", ["sine", "btfbase"])
+def test_the_service_renders_the_local_image_with_importance_sampling(files, spacing):
+    """url= samples through /sample and takes eval and pdf from /evaluate?pdf=true: the same
+    samples give the same image as the local file decoded by the same backend (the service's
+    answers are float32 on the wire, hence the tolerance)."""
+    from mlvq.service.config import ServiceConfig
+    from mlvq.service.server import ServerThread
+    mm.use_variant(VECTORIZED)
+    path, material = files[spacing], "mat" if spacing == "btfbase" else "first"
+    backend = available_backend()
+    config = ServiceConfig(materials=[str(path)], port=0, grpc_port=-1, backend=backend)
+    with ServerThread(config) as server:
+        remote = render({"type": "mlvq", "url": server.url, "material": material}, res=16,
+                        spp=8)
+    here = render(local(path, material=material, backend=backend), res=16, spp=8)
+    assert here.max() > 0
+    np.testing.assert_allclose(remote, here, rtol=1e-3, atol=1e-5 * here.max())
 
 
 def test_scalar_variant_renders(files):
@@ -306,11 +344,12 @@ def test_bench_scene_renderer_mitsuba_small(tmp_path, capsys):
     text = capsys.readouterr().out
     result = json.loads(out.read_text())
     paths = {f["path"] for f in result["frames"]}
-    assert {"reference", "http"} <= paths and "shm" not in paths
+    assert {"reference", "http", "http+is"} <= paths and "shm" not in paths
     assert "path shm: not measured" in text
     for f in result["frames"]:
         assert f["frame_ms"] > 0 and 0 < f["mlvq_share"] < 1
     assert all(r["evaluate_Mps"] > 0 and r["sample_Mps"] > 0 for r in result["sampling"])
+    assert "http" in {r["backend"] for r in result["sampling"]}
     assert len(result["convergence"]) == 4
     for name in ("default, point+sky", "glossy, sky"):
         curves = result["convergence"][name]["curves"]
