@@ -453,9 +453,10 @@ class Progress:
     line rewritten in place on a terminal, one line per batch elsewhere. The clock starts
     when the evaluation does (done == 0), so the estimate leaves set-up and tracing out."""
 
-    def __init__(self, stream=sys.stderr):
-        self.stream, self.t0 = stream, time.perf_counter()
-        self.tty = stream.isatty()
+    def __init__(self, stream=None):
+        # stderr as it is now, not as it was at import (a test may have swapped it since)
+        self.stream, self.t0 = stream or sys.stderr, time.perf_counter()
+        self.tty = self.stream.isatty()
 
     def __call__(self, done: int, total: int) -> None:
         if total <= PROGRESS_ROWS:

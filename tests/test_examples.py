@@ -86,6 +86,7 @@ def test_mitsuba_render_sh(tmp_path):
         assert (tmp_path / f"{name}.png").stat().st_size > 0, name
         with OpenEXR.File(str(tmp_path / f"{name}.exr")) as f:
             images[name] = np.asarray(next(iter(f.channels().values())).pixels, np.float64)
-    # the same samples through the service: the same image up to float32 decoding
-    np.testing.assert_allclose(images["service"], images["cosine"], rtol=1e-3, atol=1e-4)
+    # the same samples through the service (importance sampling by its /sample route): the same
+    # image up to float32 decoding
+    np.testing.assert_allclose(images["service"], images["importance"], rtol=1e-3, atol=1e-4)
     assert images["importance"].mean() == pytest.approx(images["cosine"].mean(), rel=0.2)
