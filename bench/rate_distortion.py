@@ -42,6 +42,7 @@ from mlvq.encoder.metrics import errors, heldout_set, material_errors, sample_pa
     synthetic_heldout_errors
 from mlvq.encoder.resample import Resampler
 from mlvq.encoder.synth import KINDS, synthesize
+from mlvq.errors import InvalidInput
 from mlvq.ratio import compression_ratio, file_bytes
 
 log = logging.getLogger(__name__)
@@ -259,11 +260,36 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    "and peak-memory table, e.g. 64,128,256 (default: none)")
     p.add_argument("--no-sample", action="store_true",
                    help="skip the barycentric-sampling comparison")
+    p.add_argument("--btfbase", type=Path, metavar="FOLDER",
+                   help="instead of a synthetic material: a BTFbase folder decoded at the Bonn "
+                   "directions into 8-bit images, compressed at the default grid and the "
+                   "folder's own (default quality unless --quality)")
+    p.add_argument("--texels", type=int, help="with --btfbase: an N x N texel window (default: "
+                   "the whole material)")
+    p.add_argument("--offset", default="0,0", metavar="ROW,COL",
+                   help="with --btfbase: the window's first texel (default %(default)s)")
+    p.add_argument("--material", help="with --btfbase: the folder's material (default its first)")
     p.add_argument("--json", type=Path, help="write the results as JSON")
     p.add_argument("--plot", type=Path, help="PNG plot of PSNR against ratio")
 
 
+def cmd_btfbase(args: argparse.Namespace) -> int:
+    from mlvq.bench import btfbase_rd
+
+    if args.plot or args.sizes:
+        raise InvalidInput("--plot and --sizes are for synthetic materials, not --btfbase")
+    result = btfbase_rd.run(args.btfbase, args.texels, btfbase_rd.parse_offset(args.offset),
+                            args.material, tuple(args.quality or (DEFAULT_QUALITY,)),
+                            samples=args.samples)
+    if args.json:
+        args.json.write_text(json.dumps(result, indent=1))
+        print(f"written: {args.json}")
+    return 0
+
+
 def cmd_rd(args: argparse.Namespace) -> int:
+    if args.btfbase:
+        return cmd_btfbase(args)
     try:
         sizes = [int(v) for v in args.sizes.split(",") if v.strip()]
     except ValueError:

@@ -28,10 +28,17 @@ def sample_pairs(btf: BTF, max_samples: int | None, seed: int = 0) -> tuple[np.n
 
 def coords_for(btf: BTF, d: np.ndarray, t: np.ndarray) -> np.ndarray:
     """Angles-layout rows at texel centres for (direction, texel) pairs."""
-    u = (t % btf.width + 0.5) / btf.width
-    v = (t // btf.width + 0.5) / btf.height
-    return np.stack([u, v, btf.light[d, 0], btf.light[d, 1], btf.view[d, 0], btf.view[d, 1]],
-                    axis=1).astype(np.float32)
+    return texel_coords(t % btf.width, t // btf.width, btf.width, btf.height, btf.light[d],
+                        btf.view[d])
+
+
+def texel_coords(col: np.ndarray, row: np.ndarray, width: int, height: int, light: np.ndarray,
+                 view: np.ndarray) -> np.ndarray:
+    """Angles-layout rows at the centres of texels (col, row) of a width x height material, lit
+    from `light` and seen from `view` ((theta, phi) [N, 2] each, or [2] for all rows)."""
+    light, view = np.broadcast_to(light, (len(col), 2)), np.broadcast_to(view, (len(col), 2))
+    return np.stack([(col + 0.5) / width, (row + 0.5) / height, light[:, 0], light[:, 1],
+                     view[:, 0], view[:, 1]], axis=1).astype(np.float32)
 
 
 def delta_e2000(lab1: np.ndarray, lab2: np.ndarray) -> np.ndarray:

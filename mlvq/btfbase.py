@@ -266,13 +266,20 @@ def _read_post_scale(folder: Path) -> float:
     return float(_token(_Lines(path).next(1, "the post scale")[0], float, "scale.txt line 1"))
 
 
-def read_quantreport_bytes(folder: Path) -> int | None:
-    """BTFbase's own size of the quantized database, from its quantreport.txt (None without one)."""
+def read_quantreport(folder: Path) -> dict[str, int] | None:
+    """BTFbase's own sizes from its quantreport.txt (None without one): the 8-bit raw data
+    (`raw_bytes`), its compressed file (`bytes`) and that file with 8-bit tables
+    (`quantized_bytes`)."""
     path = Path(folder) / "quantreport.txt"
     if not path.exists():
         return None
-    m = re.search(r"The size data compressed quantized = (\d+)", path.read_text(errors="replace"))
-    return int(m.group(1)) if m else None
+    text = path.read_text(errors="replace")
+    found = {key: re.search(pattern, text) for key, pattern in (
+        ("raw_bytes", r"The size data uncompressed = (\d+)"),
+        ("bytes", r"The size data uncompressed = \d+ compressed = (\d+)"),
+        ("quantized_bytes", r"The size data compressed quantized = (\d+)"))}
+    out = {key: int(m.group(1)) for key, m in found.items() if m}
+    return out or None
 
 
 def _read_database(folder: Path, prefix: str, info: dict) -> dict[str, np.ndarray]:
@@ -365,7 +372,7 @@ def read_folder(folder: str | Path, progress: Callable[[str], None] | None = Non
                 beta_interpolation="hermite")
     source = {"format": "btfbase", "cos_beta": info["cos_beta"], "code_btf": info["code_btf"],
               "hdr": hdr, "tile_map": tile_map is not None}
-    size = read_quantreport_bytes(folder)
+    size = (read_quantreport(folder) or {}).get("quantized_bytes")
     if size is not None:
         source["quantized_bytes"] = size
     mset = MaterialSet(
