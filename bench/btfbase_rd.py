@@ -30,6 +30,7 @@ from mlvq.encoder.compress import DEFAULT_GRID, DEFAULT_QUALITY, Settings, Thres
 from mlvq.encoder.metrics import HELDOUT_PAIRS, HELDOUT_ROWS, errors, material_errors, \
     random_pairs, texel_coords
 from mlvq.errors import InvalidInput
+from mlvq.kernels import make_evaluator
 from mlvq.kernels.reference import ReferenceEvaluator
 from mlvq.materialset import Grid, MaterialSet
 from mlvq.ratio import compression_ratio, file_bytes
@@ -66,13 +67,13 @@ def _decode(ev: ReferenceEvaluator, material: str, coords: np.ndarray) -> np.nda
     return linear_to_srgb8(np.clip(ev.evaluate(material, coords), 0.0, 1.0))
 
 
-def decode_btf(mset: MaterialSet, material: str, win: tuple[int, int, int, int],
+def decode_btf(ev, mset: MaterialSet, material: str, win: tuple[int, int, int, int],
                light: np.ndarray, view: np.ndarray) -> BTF:
-    """The window of `material` decoded at every (light, view) pair: an 8-bit BTF."""
+    """The window of `material` decoded by `ev` (an evaluator of `mset`) at every (light, view)
+    pair: an 8-bit BTF."""
     row, col, height, width = win
     mat = mset.material(material)
     rows, cols = np.divmod(np.arange(height * width), width)
-    ev = ReferenceEvaluator(mset, np.float32)
     images = np.empty((len(light), height, width, 3), np.uint8)
     per = max(1, DECODE_ROWS // (height * width))   # directions decoded at a time
     for d0 in range(0, len(light), per):
@@ -89,7 +90,7 @@ class Heldout:
     """Random (pair, texel) rows of the window within the measured cap, and the folder decoded
     there as 8-bit codes: the reference every file of the window is compared with."""
 
-    def __init__(self, mset: MaterialSet, material: str, win: tuple[int, int, int, int],
+    def __init__(self, ev, mset: MaterialSet, material: str, win: tuple[int, int, int, int],
                  max_theta: float, pairs: int = HELDOUT_PAIRS, seed: int = 1):
         row, col, self.height, self.width = win
         mat = mset.material(material)
@@ -101,8 +102,7 @@ class Heldout:
         self.row, self.col = np.divmod(t, self.width)
         coords = texel_coords(col + self.col, row + self.row, mat.width, mat.height,
                               self.light[self.pair], self.view[self.pair])
-        self.reference = srgb8_to_linear(_decode(ReferenceEvaluator(mset, np.float32), material,
-                                                 coords))
+        self.reference = srgb8_to_linear(_decode(ev, material, coords))
 
     def errors(self, compressed: MaterialSet, material: str) -> dict:
         coords = texel_coords(self.col, self.row, self.width, self.height,
@@ -166,7 +166,10 @@ def _print_target(t: dict) -> None:
 
 def run(folder: Path, texels: int | None = None, offset: tuple[int, int] = (0, 0),
         material: str | None = None, qualities=(DEFAULT_QUALITY,), grids: list[Grid] | None = None,
-        samples: int = SAMPLES, pairs: int = HELDOUT_PAIRS) -> dict:
+        samples: int = SAMPLES, pairs: int = HELDOUT_PAIRS, backend: str = "opencl",
+        directions: tuple[np.ndarray, np.ndarray] | None = None) -> dict:
+    """The table for the window of `material` (default: the folder's first), decoded at
+    `directions` ((light, view) pairs; default the Bonn 81 x 81)."""
     t0 = time.perf_counter()
     mset = read_folder(folder)
     material = material or next(iter(mset.materials))
@@ -176,15 +179,17 @@ def run(folder: Path, texels: int | None = None, offset: tuple[int, int] = (0, 0
     win = window(mset, material, texels, offset)
     mat = mset.material(material)
     whole = win[2:] == (mat.height, mat.width)
-    light, view = product_sampling(ring_directions(), ring_directions())
-    btf = decode_btf(mset, material, win, light, view)
-    held = Heldout(mset, material, win, float(max(light[:, 0].max(), view[:, 0].max())), pairs)
+    light, view = directions or product_sampling(ring_directions(), ring_directions())
+    # the float32 decode either way: the OpenCL kernel, or the reference at the device's precision
+    ev = ReferenceEvaluator(mset, np.float32) if backend == "numpy" else make_evaluator(mset, backend)
+    btf = decode_btf(ev, mset, material, win, light, view)
+    held = Heldout(ev, mset, material, win, float(max(light[:, 0].max(), view[:, 0].max())), pairs)
     decode_seconds = time.perf_counter() - t0
     report = read_quantreport(folder) if whole else None
     grids = grids or [DEFAULT_GRID, folder_grid(mset)]
     print(f"rate-distortion: BTFbase {material} ({folder}), texels {win[3]}x{win[2]} at row "
-          f"{win[0]}, column {win[1]}, decoded at {btf.n_directions} Bonn directions into 8-bit "
-          f"images ({btf.source_bytes()} bytes raw) in {decode_seconds:.0f} s; "
+          f"{win[0]}, column {win[1]}, decoded at {btf.n_directions} directions into 8-bit "
+          f"images ({btf.source_bytes()} bytes raw) by the {backend} decode in {decode_seconds:.0f} s; "
           f"{held.reference.shape[0]} held-out rows at {len(held.light)} random pairs")
     if report:
         print("BTFbase's own sizes (its quantreport.txt): " + "; ".join(

@@ -269,6 +269,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--offset", default="0,0", metavar="ROW,COL",
                    help="with --btfbase: the window's first texel (default %(default)s)")
     p.add_argument("--material", help="with --btfbase: the folder's material (default its first)")
+    p.add_argument("--backend", choices=("opencl", "numpy"), default="opencl",
+                   help="with --btfbase: what decodes the folder (default %(default)s)")
     p.add_argument("--json", type=Path, help="write the results as JSON")
     p.add_argument("--plot", type=Path, help="PNG plot of PSNR against ratio")
 
@@ -280,7 +282,7 @@ def cmd_btfbase(args: argparse.Namespace) -> int:
         raise InvalidInput("--plot and --sizes are for synthetic materials, not --btfbase")
     result = btfbase_rd.run(args.btfbase, args.texels, btfbase_rd.parse_offset(args.offset),
                             args.material, tuple(args.quality or (DEFAULT_QUALITY,)),
-                            samples=args.samples)
+                            samples=args.samples, backend=args.backend)
     if args.json:
         args.json.write_text(json.dumps(result, indent=1))
         print(f"written: {args.json}")
