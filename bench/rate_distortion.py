@@ -17,6 +17,8 @@ floor; on materials whose floor is under the target (`bumps`, `tiles`) it cannot
 `--sizes 64,128,256` adds the default compress at those texture sizes, each in a fresh process
 (its peak RSS is that process's), beside Havran et al.'s 1:233-1:2040 on 256^2-texel BTFs.
 
+`--btfbase FOLDER` measures a real material instead (`mlvq.bench.btfbase_rd`).
+
     python -m mlvq.bench.rate_distortion [--kind weave] [--size 32] [--sizes 64,128] [--json F]
 """
 
