@@ -24,6 +24,7 @@ import numpy as np
 
 from mlvq.btfbase import read_folder, read_quantreport
 from mlvq.encoder.btf import BTF, product_sampling, ring_directions
+from mlvq.encoder.cli import parse_grid
 from mlvq.encoder.colourspace import linear_to_srgb8, srgb8_to_linear
 from mlvq.encoder.compress import DEFAULT_GRID, DEFAULT_QUALITY, Settings, Thresholds, \
     compress_btfs
@@ -121,6 +122,17 @@ def folder_grid(mset: MaterialSet) -> Grid:
                 beta_spacing="angle" if g.beta_spacing == "angle" else "sine")
 
 
+def grid_from(text: str, mset: MaterialSet) -> Grid:
+    """A `--grid` value: 'default', 'folder' (its own counts and spacing) or
+    n_phi,n_theta,n_alpha,n_beta[,angle|sine]."""
+    if text in ("default", "folder"):
+        return DEFAULT_GRID if text == "default" else folder_grid(mset)
+    counts, _, spacing = text.rpartition(",")
+    if spacing in ("angle", "sine"):
+        return parse_grid(counts, spacing)
+    return parse_grid(text)
+
+
 def grid_label(g: Grid) -> str:
     return f"{g.n_phi},{g.n_theta},{g.n_alpha},{g.n_beta} {g.beta_spacing}"
 
@@ -165,7 +177,8 @@ def _print_target(t: dict) -> None:
 
 
 def run(folder: Path, texels: int | None = None, offset: tuple[int, int] = (0, 0),
-        material: str | None = None, qualities=(DEFAULT_QUALITY,), grids: list[Grid] | None = None,
+        material: str | None = None, qualities=(DEFAULT_QUALITY,),
+        grids: list[Grid | str] | None = None,
         samples: int = SAMPLES, pairs: int = HELDOUT_PAIRS, backend: str = "opencl",
         directions: tuple[np.ndarray, np.ndarray] | None = None) -> dict:
     """The table for the window of `material` (default: the folder's first), decoded at
@@ -177,6 +190,8 @@ def run(folder: Path, texels: int | None = None, offset: tuple[int, int] = (0, 0
         raise InvalidInput(f"{folder}: material {material!r} is HDR; this benchmark decodes LDR "
                            "folders into 8-bit images")
     win = window(mset, material, texels, offset)
+    grids = [g if isinstance(g, Grid) else grid_from(g, mset)
+             for g in grids or ("default", "folder")]
     mat = mset.material(material)
     whole = win[2:] == (mat.height, mat.width)
     light, view = directions or product_sampling(ring_directions(), ring_directions())
@@ -186,7 +201,6 @@ def run(folder: Path, texels: int | None = None, offset: tuple[int, int] = (0, 0
     held = Heldout(ev, mset, material, win, float(max(light[:, 0].max(), view[:, 0].max())), pairs)
     decode_seconds = time.perf_counter() - t0
     report = read_quantreport(folder) if whole else None
-    grids = grids or [DEFAULT_GRID, folder_grid(mset)]
     print(f"rate-distortion: BTFbase {material} ({folder}), texels {win[3]}x{win[2]} at row "
           f"{win[0]}, column {win[1]}, decoded at {btf.n_directions} directions into 8-bit "
           f"images ({btf.source_bytes()} bytes raw) by the {backend} decode in {decode_seconds:.0f} s; "

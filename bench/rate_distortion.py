@@ -271,6 +271,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--offset", default="0,0", metavar="ROW,COL",
                    help="with --btfbase: the window's first texel (default %(default)s)")
     p.add_argument("--material", help="with --btfbase: the folder's material (default its first)")
+    p.add_argument("--grid", action="append", metavar="N,N,N,N[,sine]",
+                   help="with --btfbase: a grid n_phi,n_theta,n_alpha,n_beta to compress at, "
+                   "beta even in angle or with ',sine' in sin(beta); 'default' and 'folder' "
+                   "(its own counts and spacing) are names (repeatable; default: both)")
     p.add_argument("--backend", choices=("opencl", "numpy"), default="opencl",
                    help="with --btfbase: what decodes the folder (default %(default)s)")
     p.add_argument("--json", type=Path, help="write the results as JSON")
@@ -284,7 +288,7 @@ def cmd_btfbase(args: argparse.Namespace) -> int:
         raise InvalidInput("--plot and --sizes are for synthetic materials, not --btfbase")
     result = btfbase_rd.run(args.btfbase, args.texels, btfbase_rd.parse_offset(args.offset),
                             args.material, tuple(args.quality or (DEFAULT_QUALITY,)),
-                            samples=args.samples, backend=args.backend)
+                            samples=args.samples, backend=args.backend, grids=args.grid)
     if args.json:
         args.json.write_text(json.dumps(result, indent=1))
         print(f"written: {args.json}")
@@ -294,6 +298,8 @@ def cmd_btfbase(args: argparse.Namespace) -> int:
 def cmd_rd(args: argparse.Namespace) -> int:
     if args.btfbase:
         return cmd_btfbase(args)
+    if args.grid or args.texels or args.material or args.offset != "0,0":
+        raise InvalidInput("--grid, --texels, --offset and --material go with --btfbase FOLDER")
     try:
         sizes = [int(v) for v in args.sizes.split(",") if v.strip()]
     except ValueError:

@@ -102,15 +102,20 @@ def add_encoder_options(c: argparse.ArgumentParser) -> None:
                    "most 2^-11; 23 keeps float32)")
 
 
-def settings_from(args: argparse.Namespace, btfs: list[BTF]) -> Settings:
+def parse_grid(text: str, beta_spacing: str = "angle") -> Grid:
+    """`--grid n_phi,n_theta,n_alpha,n_beta` as a Grid, with its counts checked."""
     try:
-        n = [int(v) for v in args.grid.split(",")]
-        grid = Grid(*n, beta_spacing=args.beta_spacing)
+        grid = Grid(*(int(v) for v in text.split(",")), beta_spacing=beta_spacing)
     except (TypeError, ValueError):
         raise InvalidInput(f"--grid wants four integers n_phi,n_theta,n_alpha,n_beta, "
-                           f"got {args.grid!r}") from None
+                           f"got {text!r}") from None
     if grid.n_phi < 1 or min(grid.n_theta, grid.n_alpha, grid.n_beta) < 2:
-        raise InvalidInput(f"--grid {args.grid}: n_phi >= 1 and the others >= 2")
+        raise InvalidInput(f"--grid {text}: n_phi >= 1 and the others >= 2")
+    return grid
+
+
+def settings_from(args: argparse.Namespace, btfs: list[BTF]) -> Settings:
+    grid = parse_grid(args.grid, args.beta_spacing)
     model = args.color_model or default_color_model(btfs)
     if not 0 <= args.quality <= 1:
         raise InvalidInput(f"--quality must be in [0, 1], got {args.quality}")

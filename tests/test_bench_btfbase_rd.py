@@ -19,7 +19,7 @@ from mlvq.encoder.colourspace import linear_to_srgb8
 from mlvq.encoder.compress import DEFAULT_GRID, DEFAULT_QUALITY
 from mlvq.errors import InvalidInput
 from mlvq.kernels.reference import ReferenceEvaluator
-from mlvq.materialset import Material
+from mlvq.materialset import Grid, Material
 from test_btfbase import write_folder
 
 SMALL = product_sampling(ring_directions(((0, 1), (30, 6), (60, 8))),
@@ -73,6 +73,14 @@ def test_heldout_compares_the_window_with_the_folder(folder):
     assert exact > 30 and shifted < 20
 
 
+def test_grids_by_name_or_counts(folder):
+    mset = read_folder(folder)
+    assert btfbase_rd.grid_from("default", mset) == DEFAULT_GRID
+    assert btfbase_rd.grid_from("folder", mset) == Grid(6, 4, 5, 7, beta_spacing="sine")
+    assert btfbase_rd.grid_from("16,7,11,11,sine", mset) == Grid(16, 7, 11, 11, beta_spacing="sine")
+    assert btfbase_rd.grid_from("8,5,9,9", mset) == Grid(8, 5, 9, 9)
+
+
 def test_quantreport_sizes_are_read(folder, tmp_path):
     assert read_quantreport(folder) == {"raw_bytes": 80621568, "bytes": 201649,
                                         "quantized_bytes": 80460}
@@ -119,8 +127,17 @@ def test_a_window_prints_no_whole_material_size(folder, capsys):
     (["--offset", "1"], "--offset wants ROW,COL (two integers), got '1'"),
     (["--material", "nope"], "nope"),
     (["--plot", "x.png"], "--plot and --sizes are for synthetic materials"),
+    (["--grid", "12,7,11"], "--grid wants four integers n_phi,n_theta,n_alpha,n_beta, got '12,7,11'"),
+    (["--grid", "16,7,11,11,cos"], "--grid wants four integers"),
+    (["--grid", "1,1,11,11"], "--grid 1,1,11,11: n_phi >= 1 and the others >= 2"),
 ])
 def test_bad_windows_are_one_line_errors(folder, capsys, args, message):
     assert main(["bench", "rd", "--btfbase", str(folder), "--backend", "numpy", *args]) == 1
     err = capsys.readouterr().err.strip()
     assert message in err and len(err.splitlines()) == 1
+
+
+def test_window_options_without_a_folder_are_refused(capsys):
+    assert main(["bench", "rd", "--texels", "8"]) == 1
+    assert "--grid, --texels, --offset and --material go with --btfbase FOLDER" in \
+        capsys.readouterr().err
