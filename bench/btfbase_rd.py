@@ -13,6 +13,7 @@ The targets at the default quality on real materials: >= 38 dB measured and >= 3
 and, for the whole material, a file no larger than BTFbase's own (unquantized) file.
 
     mlvq bench rd --btfbase FOLDER [--texels N] [--offset ROW,COL] [--material NAME]
+                  [--grid default|folder|N,N,N,N[,sine] ...] [--quality Q ...] [--json F]
 """
 
 from __future__ import annotations
