@@ -191,6 +191,9 @@ def run(folder: Path, texels: int | None = None, offset: tuple[int, int] = (0, 0
         raise InvalidInput(f"{folder}: material {material!r} is HDR; this benchmark decodes LDR "
                            "folders into 8-bit images")
     win = window(mset, material, texels, offset)
+    bad = [q for q in qualities if not 0 <= q <= 1]
+    if bad:
+        raise InvalidInput(f"--quality must be in [0, 1], got {bad[0]:g}")
     grids = [g if isinstance(g, Grid) else grid_from(g, mset)
              for g in grids or ("default", "folder")]
     mat = mset.material(material)

@@ -130,6 +130,7 @@ def test_a_window_prints_no_whole_material_size(folder, capsys):
     (["--grid", "12,7,11"], "--grid wants four integers n_phi,n_theta,n_alpha,n_beta, got '12,7,11'"),
     (["--grid", "16,7,11,11,cos"], "--grid wants four integers"),
     (["--grid", "1,1,11,11"], "--grid 1,1,11,11: n_phi >= 1 and the others >= 2"),
+    (["--quality", "1.5"], "--quality must be in [0, 1], got 1.5"),
 ])
 def test_bad_windows_are_one_line_errors(folder, capsys, args, message):
     assert main(["bench", "rd", "--btfbase", str(folder), "--backend", "numpy", *args]) == 1
