@@ -83,7 +83,7 @@ def sample_query(rows: np.ndarray, *, material: Any = None, quality: Any = None,
     if material is not None and not isinstance(material, str):
         raise BadRequest("material must be a string")
     quality = wire.check_quality(quality)
-    max_error = wire._max_error(max_error, quality)
+    max_error = wire.parse_max_error(max_error, quality)
     layout = wire.check_layout(layout)
     width = SAMPLE_WIDTH[layout]
     if rows.ndim != 2 or rows.shape[1] != width:
@@ -103,7 +103,7 @@ def sample_query_from_rest(body: bytes | bytearray | memoryview, media: str,
         if not isinstance(obj, dict) or "rows" not in obj:
             raise BadRequest("JSON body must be an object with \"rows\" (a list of rows)")
         layout = wire.check_layout(obj.get("layout", params.get("layout")))
-        rows = wire._float_rows(obj["rows"], "rows", SAMPLE_WIDTH[layout])
+        rows = wire.json_float_rows(obj["rows"], "rows", SAMPLE_WIDTH[layout])
         return sample_query(rows, material=params.get("material") or obj.get("material"),
                             quality=obj.get("quality", params.get("quality")), layout=layout,
                             max_error=obj.get("max_error", params.get("max_error")))

@@ -94,7 +94,7 @@ def query(coords: np.ndarray, *, material: str | None = None, quality: Any = Non
     if material is not None and not isinstance(material, str):
         raise BadRequest("material must be a string")
     quality = check_quality(quality)
-    max_error = _max_error(max_error, quality)
+    max_error = parse_max_error(max_error, quality)
     layout = check_layout(layout)
     width = pm.LAYOUT_WIDTH[layout]
     if coords.ndim != 2 or coords.shape[1] != width:
@@ -119,7 +119,7 @@ def check_quality(quality: Any) -> str | None:
     return quality
 
 
-def _max_error(value: Any, quality: str | None) -> float | None:
+def parse_max_error(value: Any, quality: str | None) -> float | None:
     """An error budget: a finite number >= 0 (a string in a URL), with quality=auto only."""
     if value is None:
         return None
@@ -338,7 +338,7 @@ def json_text(v: Any) -> str:
     return text if len(text) <= 40 else text[:37] + "..."
 
 
-def _float_rows(values: Any, what: str, width: int) -> np.ndarray:
+def json_float_rows(values: Any, what: str, width: int) -> np.ndarray:
     """JSON rows of numbers to float32 [N, width], with errors naming the first bad row."""
     if not isinstance(values, list):
         raise BadRequest(f"{what} must be a list, got {type(values).__name__}")
@@ -365,7 +365,7 @@ def query_from_json(body: bytes | bytearray, params: Mapping[str, str]) -> Query
     layout = check_layout(obj.get("layout", params.get("layout")))
     quality = obj.get("quality", params.get("quality"))
     check_quality(quality)  # before the rows are parsed, which can take long
-    coords = _float_rows(obj["coords"], "coords", pm.LAYOUT_WIDTH[layout])
+    coords = json_float_rows(obj["coords"], "coords", pm.LAYOUT_WIDTH[layout])
     mask = obj.get("mask")
     if mask is not None:
         if not isinstance(mask, list) or not all(isinstance(m, (bool, int)) for m in mask):
@@ -505,7 +505,7 @@ def query_from_v2(model: str, inputs: list[tuple[str, str, tuple[int, ...], Any,
     layout_param = _str_param(params, "layout")
     quality = check_quality(_str_param(params, "quality"))
     max_error = _param_value(params["max_error"]) if "max_error" in params else None
-    _max_error(max_error, quality)  # before any data is read
+    parse_max_error(max_error, quality)  # before any data is read
     arrays: dict[str, np.ndarray] = {}
     for name, datatype, shape, data, raw, tparams in inputs:
         if name not in (INPUT, MASK_INPUT):
