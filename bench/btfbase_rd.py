@@ -214,8 +214,8 @@ def run(folder: Path, texels: int | None = None, offset: tuple[int, int] = (0, 0
             f"{what} {report[key]} bytes (1:{btf.source_bytes() / report[key]:.0f})"
             for key, what in (("bytes", "its file"), ("quantized_bytes", "with 8-bit tables"))
             if key in report))
-    print(f"{'grid':<16} {'q':>4} {'bytes':>9} {'ratio':>7} {'PSNR':>6} {'dE00':>5} {'hPSNR':>6} "
-          f"{'hdE00':>5} {'sec':>7}", flush=True)
+    print(f"{'grid':<16} {'q':>4} {'bytes':>9} {'ratio':>7} {'PSNR':>6} {'dE00':>5} {'uPSNR':>6} "
+          f"{'udE00':>5} {'sec':>7}", flush=True)
     rows = []
     for grid in grids:
         for q in qualities:

@@ -298,7 +298,7 @@ def main_mitsuba(args) -> int:
     """`bench scene --renderer mitsuba` with bench scene's --resolutions, --repeats, --paths
     (of reference, kernel, http), --device, --json and --plot."""
     from mlvq.bench.report import write_json
-    from mlvq.bench.scene import _resolution
+    from mlvq.bench.scene import parse_resolution
     paths = [p for p in args.paths if p in MITSUBA_PATHS]
     for p in args.paths:
         if p not in MITSUBA_PATHS:
@@ -313,7 +313,7 @@ def main_mitsuba(args) -> int:
         except DeviceUnavailable as exc:
             print(f"no OpenCL device ({exc}): the kernel path is left out")
     result = run_mitsuba(args.resolutions, args.repeats, paths, device,
-                         _resolution(args.convergence_size), args.reference_spp, args.max_spp)
+                         parse_resolution(args.convergence_size), args.reference_spp, args.max_spp)
     write_json(result, args.json)
     if args.plot:
         plot(result, args.plot)

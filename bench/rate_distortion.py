@@ -40,8 +40,8 @@ from mlvq.encoder.btf import BTF
 from mlvq.encoder.compress import DEFAULT_GRID, DEFAULT_QUALITY, Compressor, Settings, Thresholds, \
     compress_btfs, rgb_scale_for
 from mlvq.encoder.fit import decode_weights
-from mlvq.encoder.metrics import errors, unseen_set, material_errors, sample_pairs, \
-    unseen_pair_errors
+from mlvq.encoder.metrics import UNSEEN_PAIRS, errors, material_errors, sample_pairs, \
+    unseen_pair_errors, unseen_set
 from mlvq.encoder.resample import Resampler
 from mlvq.encoder.synth import DEFAULT_SEED, KINDS, synthesize
 from mlvq.errors import InvalidInput
@@ -54,7 +54,6 @@ QUALITIES = (0.25, 0.5, 0.75)   # --quality 1 adds the near-lossless point (2 mi
 # the default quality's target on KIND at SIZE: (measured dB, unseen-pair dB, ratio)
 TARGET = (34.0, 31.0, 40.0)
 SAMPLES = 200_000
-UNSEEN_PAIRS = 2000
 HAVRAN = "1:233-1:2040"          # Havran, Filip, Myszkowski 2010, 256^2-texel Bonn BTFs
 
 
@@ -290,8 +289,7 @@ def cmd_btfbase(args: argparse.Namespace) -> int:
                             args.material, tuple(args.quality or (DEFAULT_QUALITY,)),
                             samples=args.samples, backend=args.backend, grids=args.grid)
     if args.json:
-        args.json.write_text(json.dumps(result, indent=1))
-        print(f"written: {args.json}")
+        write_json(result, args.json)
     return 0
 
 

@@ -622,7 +622,7 @@ def plot(result: dict, path: Path) -> None:
 
 # -- command line ------------------------------------------------------------------------------
 
-def _resolution(text: str) -> tuple[int, int]:
+def parse_resolution(text: str) -> tuple[int, int]:
     try:
         w, h = (int(x) for x in text.lower().split("x"))
     except ValueError:
@@ -641,7 +641,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help=f"comma-separated: default (the packaged material), {BIG_MATERIAL} (random "
                         "codebooks of 12 MiB, 256^2 texels), .mlvq files or BTFbase folders "
                         "(first material of each)")
-    p.add_argument("--resolutions", type=_list(_resolution), default=list(RESOLUTIONS),
+    p.add_argument("--resolutions", type=_list(parse_resolution), default=list(RESOLUTIONS),
                    help="comma-separated WIDTHxHEIGHT (default: the paper's three)")
     p.add_argument("--presets", type=_list(str), default=list(QUALITIES),
                    help="qualities of the main frames (default: every preset and auto)")

@@ -5,7 +5,6 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import sys
 import time
 from dataclasses import replace
 from pathlib import Path
@@ -210,14 +209,13 @@ def cmd_compress(args: argparse.Namespace) -> int:
     if not pairs:
         raise InvalidInput("nothing to compress: give IN and/or -m NAME=PATH")
     crop = _crop(args.crop)
-    settings_from(args, [])  # a bad option fails before a big set is read
-    progress = progress_mode(args)
+    progress = settings_from(args, []).progress  # a bad option fails before a big set is read
     seconds = {}  # the summary line's stages, which add up to the command's time
     t = time.perf_counter()
     btfs = _load_all(pairs, crop, progress)
     settings = settings_from(args, list(btfs.values()))
     source = sum(b.source_bytes() for b in btfs.values())
-    settings = replace(settings, progress=progress, max_bytes=source)
+    settings = replace(settings, max_bytes=source)
     seconds["reading"], t = _lap(t)
     mset = compress_btfs(btfs, settings, {"command": "mlvq compress"})
     seconds["compress"], t = _lap(t)

@@ -148,9 +148,9 @@ def unseen_set(btf: BTF, pairs: int = UNSEEN_PAIRS,
 
 
 def unseen_pair_errors(mset: MaterialSet, material: str, btf: BTF,
-                             pairs: int = UNSEEN_PAIRS, seed: int = 1,
-                             held: tuple[BTF, np.ndarray, np.ndarray] | None = None
-                             ) -> dict[str, float]:
+                       pairs: int = UNSEEN_PAIRS, seed: int = 1,
+                       held: tuple[BTF, np.ndarray, np.ndarray] | None = None
+                       ) -> dict[str, float]:
     """Compare the decode with `unseen_set` (made here unless given, so that several files of
     one source share it): how the fit generalises."""
     fresh, d, t = held if held is not None else unseen_set(btf, pairs, seed)

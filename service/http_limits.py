@@ -34,8 +34,7 @@ import logging
 import resource
 import threading
 import time
-import dataclasses
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any, Callable, Iterator
 
 from uvicorn.protocols.http.auto import AutoHTTPProtocol
@@ -86,7 +85,7 @@ def fit_to_descriptors(limits: HttpLimits, ports: int = 1) -> HttpLimits:
     if cap < limits.max_connections:
         logger.warning("connection limit lowered from %d to %d to stay below the process's "
                        "descriptor limit of %d (ulimit -n)", limits.max_connections, cap, soft)
-    return dataclasses.replace(limits, max_connections=cap, backlog=backlog)
+    return replace(limits, max_connections=cap, backlog=backlog)
 
 
 class ThrottledLog:

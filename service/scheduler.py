@@ -64,9 +64,6 @@ class Scheduler:
     def __len__(self) -> int:
         return len(self._queue)
 
-    def __iter__(self):
-        return iter(list(self._queue))
-
     def __contains__(self, job: Work) -> bool:
         return job in self._queue
 
