@@ -10,6 +10,7 @@ as /evaluate rows of the same preset, so /sample answers what /evaluate answers 
 from __future__ import annotations
 
 import asyncio
+import threading
 import weakref
 from dataclasses import dataclass
 from typing import Any, Mapping
@@ -142,12 +143,16 @@ class Sampling:
         self.core = core
         self._references: weakref.WeakKeyDictionary[LoadedSet, ReferenceEvaluator] = \
             weakref.WeakKeyDictionary()
+        self._building = threading.Lock()
 
     def _reference(self, lset: LoadedSet) -> ReferenceEvaluator:
-        ref = self._references.get(lset)
-        if ref is None:
-            ref = self._references[lset] = ReferenceEvaluator(lset.mset)
-        return ref
+        """The set's float64 reference, built once (in an executor thread: building it copies
+        the codebooks to float64, too long for the event loop)."""
+        with self._building:
+            ref = self._references.get(lset)
+            if ref is None:
+                ref = self._references[lset] = ReferenceEvaluator(lset.mset)
+            return ref
 
     async def sample(self, q: SampleQuery) -> tuple[str, str, np.ndarray]:
         """(material, preset, float32 [N, d + 4]: direction, r, g, b, pdf)."""
@@ -172,10 +177,9 @@ class Sampling:
         """float64 [N] pdf of an evaluated query's rows with the preset it decoded with; 0 for
         rows its mask leaves out."""
         _, lset = self.core.registry.lookup(answer.material)
-        ref = self._reference(lset)
         covered = await asyncio.get_running_loop().run_in_executor(
-            None, lambda: ref.pdf(answer.material, query.coords.astype(np.float64),
-                                  answer.quality, query.layout))
+            None, lambda: self._reference(lset).pdf(
+                answer.material, query.coords.astype(np.float64), answer.quality, query.layout))
         if query.mask is None:
             return covered
         full = np.zeros(query.rows)
