@@ -9,6 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
+from mlvq.btfbase import quantized_bytes
 from mlvq.kernels import BACKENDS, PRESETS, make_evaluator
 from mlvq.kernels import parametrization as pm
 from mlvq.kernels.calibration import AUTO, QUALITIES, calibration, choose_quality
@@ -102,8 +103,7 @@ def info(mset: MaterialSet) -> dict:
         for directions, per_texel in (("grid", grid_values), ("81x81", 81 * 81)):
             figures[f"{source}, {directions}"] = compression_ratio(
                 texels * per_texel * bytes_per_value, stored)
-    btfbase_bytes = mset.info.get("btfbase", {}).get("quantized_bytes") \
-        if isinstance(mset.info.get("btfbase"), dict) else None
+    btfbase_bytes = quantized_bytes(mset)
     return {
         "color_model": mset.color_model, "grid": g.to_json(),
         "output_transfer": mset.output_transfer, "azimuth_sign": mset.azimuth_sign,

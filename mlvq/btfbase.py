@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import re
 from pathlib import Path
-from typing import Callable
+from typing import Any, Callable
 
 import numpy as np
 
@@ -264,6 +264,13 @@ def _read_post_scale(folder: Path) -> float:
     if not path.exists():
         return 1.0
     return float(_token(_Lines(path).next(1, "the post scale")[0], float, "scale.txt line 1"))
+
+
+def quantized_bytes(mset: Any) -> int | None:
+    """BTFbase's own quantized size recorded in an imported set's header, if any."""
+    report = mset.info.get("btfbase")
+    size = report.get("quantized_bytes") if isinstance(report, dict) else None
+    return size if isinstance(size, int) else None
 
 
 def read_quantreport(folder: Path) -> dict[str, int] | None:

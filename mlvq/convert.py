@@ -44,5 +44,5 @@ def cmd_convert(args: argparse.Namespace) -> int:
 
 
 def _size(mset) -> str:
-    size = mset.info.get("btfbase", {}).get("quantized_bytes")
-    return f"{size:,d} bytes" if isinstance(size, int) else "not reported"
+    size = btfbase.quantized_bytes(mset)
+    return f"{size:,d} bytes" if size is not None else "not reported"
