@@ -30,7 +30,7 @@ from pathlib import Path
 import numpy as np
 
 from mlvq.bench.report import Column, Table
-from mlvq.clients.scene import FOV_DEG, camera_distance
+from mlvq.clients.scene import FOV_DEG, camera_distance, sample_light
 from mlvq.materialset import Grid, MaterialSet, default_material_path
 from mlvq.testing import analytic_material_set, random_coords, to_vectors
 
@@ -52,7 +52,6 @@ def scene_dict(mi, width: int, height: int, spp: int, bsdf: dict, depth: int,
                sky: float = 0.0, point: bool = True) -> dict:
     d = camera_distance()
     t = mi.ScalarTransform4f()
-    light = np.array([0.6, 0.8, d])
     scene = {"type": "scene", "integrator": {"type": "path", "max_depth": depth},
              "sensor": {"type": "perspective", "fov": FOV_DEG, "fov_axis": "y",
                         "to_world": t.look_at(origin=[0, 0, d], target=[0, 0, 0], up=[0, 1, 0]),
@@ -60,10 +59,10 @@ def scene_dict(mi, width: int, height: int, spp: int, bsdf: dict, depth: int,
                                  "rfilter": {"type": "box"}},
                         "sampler": {"type": "independent", "sample_count": spp}},
              "ball": {"type": "sphere", "bsdf": bsdf}}
-    if point:
-        scene["light"] = {"type": "point", "position": light.tolist(),
-                          "intensity": {"type": "rgb",
-                                        "value": float((np.linalg.norm(light) - 1) ** 2)}}
+    if point:  # the ray caster's light (the same frame, the same irradiance)
+        light = sample_light()
+        scene["light"] = {"type": "point", "position": light.position.tolist(),
+                          "intensity": {"type": "rgb", "value": float(light.intensity[0])}}
     if sky:
         scene["sky"] = {"type": "constant", "radiance": {"type": "rgb", "value": sky}}
     return scene

@@ -493,6 +493,13 @@ def camera_distance(fov_deg: float = FOV_DEG, disc: float = DISC_OF_HEIGHT) -> f
     return 1.0 / math.sin(math.atan(disc * math.tan(math.radians(fov_deg) / 2)))
 
 
+def sample_light() -> PointLight:
+    """The papers' frame's point light, beside the camera, its intensity set for unit
+    irradiance at the sphere's nearest point."""
+    at = np.array([0.6, 0.8, camera_distance()])
+    return PointLight(at, np.full(3, (np.linalg.norm(at) - 1.0) ** 2))
+
+
 def sample_scene(width: int, height: int, material: str, uv_scale: np.ndarray) -> Scene:
     """One material as its papers show it: the unit sphere of the papers' frame with the point
     light beside the camera, intensity set for unit irradiance at the sphere's nearest point."""
@@ -503,9 +510,7 @@ def sample_scene(width: int, height: int, material: str, uv_scale: np.ndarray) -
     ball = Sphere(name="ball", material=material, uv_scale=np.asarray(uv_scale, np.float64),
                   two_sided=False, center=np.zeros(3), radius=1.0,
                   pole=np.array([0.0, 1.0, 0.0]), meridian=np.array([0.0, 0.0, -1.0]))
-    light_at = np.array([0.6, 0.8, d])
-    light = PointLight(light_at, np.full(3, (np.linalg.norm(light_at) - 1.0) ** 2))
-    return Scene(camera, [light], [ball], shadows=False)
+    return Scene(camera, [sample_light()], [ball], shadows=False)
 
 
 def texel_per_pixel_uv_scale(width: int, height: int, texels: tuple[int, int]) -> np.ndarray:
